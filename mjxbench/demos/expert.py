@@ -1,0 +1,190 @@
+"""Scripted expert: a closed-loop waypoint plan over the observed piece and target poses.
+
+Phases: approach above the piece, touch, suction on, lift, transport to a pre-place pose offset
+along the target fixture's approach axis (straight down onto the stand; down the channel axis of
+the tilted frame), place/insert, release, retreat. Waypoints are recomputed every step from the
+observation, so the plan follows the perturbed poses. The cup pose that puts the piece at a
+desired pose uses the grasp measured at attachment, so an off-centre grasp still places exactly.
+
+It is a `Policy` (carry = phase and grasp), runs batched under vmap/scan, and drives either action
+space: ee_delta directly, joint_delta by quantising the IK step to one joint's +/-0.1 rad move.
+Optional noise (per-step action noise, per-episode waypoint jitter) gives datasets variety.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjxbench.envs import controllers as ctl
+from mjxbench.envs.rotations import quat_angle, quat_conj, quat_mul, quat_to_mat
+from mjxbench.policies import Policy
+from mjxbench.scenes.template import _euler_to_quat
+
+APPROACH, DESCEND, LIFT, PREPLACE, PLACE, RELEASE, RETREAT = range(7)
+PHASE_NAMES = ("approach", "descend", "lift", "preplace", "place", "release", "retreat")
+# The cup's z points into the face it holds: 180 degrees about x from the piece frame.
+_FLIP_X = jnp.array([0.0, 1.0, 0.0, 0.0])
+_FLIP_Z = jnp.array([0.0, 0.0, 0.0, 1.0])
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    hover: float = 0.08  # m above the face before descending
+    lift: float = 0.25  # m the piece rises before transport
+    preplace: float = 0.10  # m back along the approach axis before the final move
+    place_clearance: float = 0.004  # m short of the target when releasing
+    retreat: float = 0.10  # m back along the tool axis after release
+    gain: float = 1.0
+    max_speed: float = 0.6  # fraction of the action range used for translation
+    action_noise: float = 0.0  # std of Gaussian noise added to ee_delta actions
+    waypoint_jitter: float = 0.0  # m, per-episode uniform offset of the pre-place waypoint
+    release_steps: int = 4
+
+
+class ExpertCarry(NamedTuple):
+    phase: jax.Array
+    timer: jax.Array
+    grasp_pos: jax.Array  # cup position in the piece frame at attachment
+    grasp_quat: jax.Array  # cup orientation in the piece frame at attachment
+    lift_pos: jax.Array  # cup position to lift to
+    retreat_pos: jax.Array
+    jitter: jax.Array
+
+
+def _frame_apply(pos, quat, local_pos, local_quat):
+    return pos + quat_to_mat(quat) @ local_pos, quat_mul(quat, local_quat)
+
+
+def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
+    task = env.task
+    half = jnp.asarray(task.piece.size)
+    # The target fixture's z axis expressed in the target piece frame: the approach direction.
+    piece_in_fixture = _euler_to_quat(task.target.piece_euler)
+    rot = np.zeros(9)
+    import mujoco
+
+    mujoco.mju_quat2Mat(rot, piece_in_fixture)
+    approach_local = jnp.asarray(rot.reshape(3, 3).T @ np.array([0.0, 0.0, 1.0]))
+
+    def default_grasp(obs):
+        """Cup at the centre of the +z face, turned whichever way of the two symmetric ones is nearer."""
+        piece_quat = obs["object"][3:]
+        options = jnp.stack([_FLIP_X, quat_mul(_FLIP_Z, _FLIP_X)])
+        world = jax.vmap(lambda q: quat_mul(piece_quat, q))(options)
+        nearest = jnp.argmin(jax.vmap(lambda q: quat_angle(q, obs["ee"][3:]))(world))
+        return jnp.array([0.0, 0.0, half[2]]), options[nearest]
+
+    def init(params, obs, key):
+        gpos, gquat = default_grasp(obs)
+        jitter = jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0) * cfg.waypoint_jitter
+        zero3 = jnp.zeros(3)
+        return ExpertCarry(jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), gpos, gquat, zero3, zero3, jitter)
+
+    def plan(obs, carry: ExpertCarry):
+        """-> (desired cup pos, desired cup quat, suction command, next carry)."""
+        piece_pos, piece_quat = obs["object"][:3], obs["object"][3:]
+        target_pos, target_quat = obs["target"][:3], obs["target"][3:]
+        ee_pos, ee_quat = obs["ee"][:3], obs["ee"][3:]
+        attached = obs["suction"][1] > 0.5
+        phase, timer = carry.phase, carry.timer
+
+        # Before attachment, keep re-deriving the grasp from the (possibly moving) piece.
+        gpos, gquat = default_grasp(obs)
+        gpos = jnp.where(phase <= DESCEND, gpos, carry.grasp_pos)
+        gquat = jnp.where(phase <= DESCEND, gquat, carry.grasp_quat)
+        grasp_world_pos, grasp_world_quat = _frame_apply(piece_pos, piece_quat, gpos, gquat)
+        normal = quat_to_mat(piece_quat)[:, 2]
+        approach = quat_to_mat(target_quat) @ approach_local
+
+        def cup_for_piece(pos, quat):
+            return _frame_apply(pos, quat, carry.grasp_pos, carry.grasp_quat)
+
+        waypoints_pos = jnp.stack(
+            [
+                grasp_world_pos + cfg.hover * normal,
+                grasp_world_pos - 0.004 * normal,
+                carry.lift_pos,
+                cup_for_piece(target_pos + (cfg.preplace + 0.0) * approach + carry.jitter, target_quat)[0],
+                cup_for_piece(target_pos + cfg.place_clearance * approach, target_quat)[0],
+                ee_pos,
+                carry.retreat_pos,
+            ]
+        )
+        place_quat = cup_for_piece(target_pos, target_quat)[1]
+        waypoints_quat = jnp.stack(
+            [grasp_world_quat, grasp_world_quat, ee_quat, place_quat, place_quat, ee_quat, ee_quat]
+        )
+        want_pos, want_quat = waypoints_pos[phase], waypoints_quat[phase]
+        pos_err = jnp.linalg.norm(want_pos - ee_pos)
+        rot_err = quat_angle(want_quat, ee_quat)
+
+        # Phase transitions.
+        reached = {
+            APPROACH: (pos_err < 0.01) & (rot_err < 0.05),
+            DESCEND: attached,
+            LIFT: pos_err < 0.02,
+            PREPLACE: (pos_err < 0.01) & (rot_err < 0.03),
+            PLACE: (pos_err < 0.006) & (rot_err < 0.03),
+            RELEASE: (timer >= cfg.release_steps) & ~attached,
+            RETREAT: jnp.zeros((), bool),
+        }
+        advance = jnp.stack([reached[i] for i in range(7)])[phase]
+        next_phase = jnp.where(advance, jnp.minimum(phase + 1, RETREAT), phase)
+        # Measure the grasp the moment the piece is attached, and fix the lift/retreat waypoints.
+        measured_pos = quat_to_mat(piece_quat).T @ (ee_pos - piece_pos)
+        measured_quat = quat_mul(quat_conj(piece_quat), ee_quat)
+        just_attached = (phase == DESCEND) & advance
+        new_carry = ExpertCarry(
+            phase=next_phase,
+            timer=jnp.where(advance, 0, timer + 1),
+            grasp_pos=jnp.where(just_attached, measured_pos, carry.grasp_pos),
+            grasp_quat=jnp.where(just_attached, measured_quat, carry.grasp_quat),
+            lift_pos=jnp.where(just_attached, ee_pos + jnp.array([0.0, 0.0, cfg.lift]), carry.lift_pos),
+            retreat_pos=jnp.where(
+                (phase == PLACE) & advance,
+                ee_pos - cfg.retreat * quat_to_mat(ee_quat)[:, 2],
+                carry.retreat_pos,
+            ),
+            jitter=carry.jitter,
+        )
+        suction = (phase == DESCEND) & (pos_err < 0.012) | ((phase >= LIFT) & (phase <= PLACE))
+        suction = suction | (attached & (phase == DESCEND))
+        return want_pos, want_quat, suction, new_carry
+
+    def ee_action(obs, want_pos, want_quat, suction):
+        err = env.ee_pose_error(obs, want_pos, want_quat)
+        c = env.controller
+        trans = jnp.clip(cfg.gain * err[:3] / c.max_translation, -cfg.max_speed, cfg.max_speed)
+        rot = jnp.clip(cfg.gain * err[3:] / c.max_rotation, -1.0, 1.0)
+        return jnp.concatenate([trans, rot, jnp.where(suction, 1.0, -1.0)[None]])
+
+    if env.action_space == ctl.EE_DELTA:
+
+        def apply(params, obs, carry, key):
+            want_pos, want_quat, suction, carry = plan(obs, carry)
+            action = ee_action(obs, want_pos, want_quat, suction)
+            noise = cfg.action_noise * jax.random.normal(key, (7,)).at[6].set(0.0)
+            return jnp.clip(action + noise, -1.0, 1.0), carry
+
+    else:
+        n = env.n_joints
+        step = env.controller.joint_step
+
+        def apply(params, obs, carry, key):
+            want_pos, want_quat, suction, carry = plan(obs, carry)
+            twist = env.ee_pose_error(obs, want_pos, want_quat)
+            dq = ctl.dls_joint_step(env.site_jacobian_at(obs["joints"][:n]), twist, env.controller.ik_damping)
+            j = jnp.argmax(jnp.abs(dq))
+            move = ctl.joint_action_index(0, 1) + 2 * j + (dq[j] < 0)
+            joint_action = jnp.where(jnp.abs(dq[j]) > step / 2, move, 0)
+            commanded = obs["suction"][0] > 0.5
+            suction_action = jnp.where(suction, ctl.suction_on_action(n), ctl.suction_off_action(n))
+            action = jnp.where(suction != commanded, suction_action, joint_action)
+            return action.astype(jnp.int32), carry
+
+    return Policy(init=init, apply=apply)
