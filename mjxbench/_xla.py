@@ -12,10 +12,22 @@ import os
 import sys
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+# XLA aborts on flags it does not know, and jaxlib 0.11 (the GPU image's) no longer has this one.
+_FLAG_JAXLIB = ((0, 7), (0, 11))
+
+
+def _jaxlib_knows_flag() -> bool:
+    from importlib import metadata
+
+    try:
+        version = tuple(int(p) for p in metadata.version("jaxlib").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return False
+    return _FLAG_JAXLIB[0] <= version < _FLAG_JAXLIB[1]
 
 
 def apply_cpu_defaults() -> None:
-    if os.environ.get("MJXBENCH_XLA_DEFAULTS", "1") == "0":
+    if os.environ.get("MJXBENCH_XLA_DEFAULTS", "1") == "0" or not _jaxlib_knows_flag():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     missing = [f for f in CPU_FLAGS if f.split("=")[0] not in flags]

@@ -56,6 +56,9 @@ def test_scripted_motion_achieves_every_stage(driver, expert_run):
     for stage in ("pickup", "place", "align"):
         assert np.all(np.asarray(final.metrics[stage]) == 1.0), (driver.env.task.name, stage)
     assert not np.any(np.asarray(final.metrics["unstable"]))
+    # Installing the piece loads the target fixture with (at least most of) its weight.
+    weight = driver.env.task.piece.mass * 9.81
+    assert np.all(np.asarray(final.metrics["peak_force"]) > 0.5 * weight)
 
 
 def test_suction_attaches_only_on_contact_and_lifts_the_piece(driver, expert_run):

@@ -54,6 +54,17 @@ class ExpertCarry(NamedTuple):
     lift_pos: jax.Array  # cup position to lift to
     retreat_pos: jax.Array
     jitter: jax.Array
+    q_cmd: jax.Array  # joint_delta: the servo targets this expert has commanded
+    stuck: jax.Array  # joint_delta: no single 0.1 rad move brings the cup closer to the waypoint
+
+
+# Phase-completion tolerances: (approach pos, approach rot, lift pos, preplace pos, preplace rot,
+# place pos, place rot, depth pressed into the face, face gap that switches suction on).
+# joint_delta moves on a 0.1 rad lattice, so its waypoints are only reachable to a few cm.
+_FINE = (0.01, 0.05, 0.02, 0.01, 0.03, 0.006, 0.03, 0.004, 0.012)
+_COARSE = (0.03, 0.2, 0.05, 0.03, 0.12, 0.02, 0.08, 0.02, 0.015)
+# Weight of orientation error against position error (m per rad) when ranking joint moves.
+_ROT_WEIGHT = 0.15
 
 
 def _frame_apply(pos, quat, local_pos, local_quat):
@@ -83,7 +94,15 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
         gpos, gquat = default_grasp(obs)
         jitter = jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0) * cfg.waypoint_jitter
         zero3 = jnp.zeros(3)
-        return ExpertCarry(jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), gpos, gquat, zero3, zero3, jitter)
+        return ExpertCarry(
+            jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), gpos, gquat, zero3, zero3, jitter,
+            obs["joints"][: env.n_joints], jnp.zeros((), bool),
+        )
+
+    coarse = env.action_space == ctl.JOINT_DELTA
+    (approach_pos, approach_rot, lift_pos, pre_pos, pre_rot, place_pos, place_rot, press, suction_gap) = (
+        _COARSE if coarse else _FINE
+    )
 
     def plan(obs, carry: ExpertCarry):
         """-> (desired cup pos, desired cup quat, suction command, next carry)."""
@@ -107,7 +126,7 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
         waypoints_pos = jnp.stack(
             [
                 grasp_world_pos + cfg.hover * normal,
-                grasp_world_pos - 0.004 * normal,
+                grasp_world_pos - press * normal,
                 carry.lift_pos,
                 cup_for_piece(target_pos + (cfg.preplace + 0.0) * approach + carry.jitter, target_quat)[0],
                 cup_for_piece(target_pos + cfg.place_clearance * approach, target_quat)[0],
@@ -124,12 +143,13 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
         rot_err = quat_angle(want_quat, ee_quat)
 
         # Phase transitions.
+        stuck = carry.stuck & coarse
         reached = {
-            APPROACH: (pos_err < 0.01) & (rot_err < 0.05),
+            APPROACH: (pos_err < approach_pos) & (rot_err < approach_rot) | stuck,
             DESCEND: attached,
-            LIFT: pos_err < 0.02,
-            PREPLACE: (pos_err < 0.01) & (rot_err < 0.03),
-            PLACE: (pos_err < 0.006) & (rot_err < 0.03),
+            LIFT: (pos_err < lift_pos) | stuck,
+            PREPLACE: (pos_err < pre_pos) & (rot_err < pre_rot) | stuck,
+            PLACE: (pos_err < place_pos) & (rot_err < place_rot) | stuck,
             RELEASE: (timer >= cfg.release_steps) & ~attached,
             RETREAT: jnp.zeros((), bool),
         }
@@ -151,8 +171,11 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
                 carry.retreat_pos,
             ),
             jitter=carry.jitter,
+            q_cmd=carry.q_cmd,
+            stuck=jnp.where(advance, False, carry.stuck),
         )
-        suction = (phase == DESCEND) & (pos_err < 0.012) | ((phase >= LIFT) & (phase <= PLACE))
+        face_gap = jnp.dot(ee_pos - piece_pos, normal) - half[2]
+        suction = (phase == DESCEND) & (face_gap < suction_gap) | ((phase >= LIFT) & (phase <= PLACE))
         suction = suction | (attached & (phase == DESCEND))
         return want_pos, want_quat, suction, new_carry
 
@@ -173,18 +196,35 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
 
     else:
         n = env.n_joints
-        step = env.controller.joint_step
+
+        table = jnp.asarray(ctl.joint_delta_table(n, env.controller.joint_step))[: 1 + 2 * n]
+        limits = env.joint_limits
 
         def apply(params, obs, carry, key):
+            """Two-move lookahead on the joint lattice; executes the first move of the best pair.
+
+            Single joint moves cannot descend straight down (each also turns the cup), so ranking
+            pairs of moves avoids the lattice's shallow local minima.
+            """
             want_pos, want_quat, suction, carry = plan(obs, carry)
-            twist = env.ee_pose_error(obs, want_pos, want_quat)
-            dq = ctl.dls_joint_step(env.site_jacobian_at(obs["joints"][:n]), twist, env.controller.ik_damping)
-            j = jnp.argmax(jnp.abs(dq))
-            move = ctl.joint_action_index(0, 1) + 2 * j + (dq[j] < 0)
-            joint_action = jnp.where(jnp.abs(dq[j]) > step / 2, move, 0)
+            pairs = table[:, None, :] + table[None, :, :]
+            candidates = jnp.clip(carry.q_cmd + pairs.reshape(-1, n), limits[:, 0], limits[:, 1])
+            pos, quat = jax.vmap(env.site_pose_at)(candidates)
+            # Near the face only position matters; the grasp orientation was fixed on approach.
+            rot_weight = jnp.where((carry.phase == DESCEND) | (carry.phase == LIFT), 0.02, _ROT_WEIGHT)
+            score = jnp.linalg.norm(pos - want_pos, axis=1) + rot_weight * jax.vmap(
+                lambda q: quat_angle(q, want_quat)
+            )(quat)
+            best = jnp.argmin(score.reshape(len(table), len(table)).min(axis=1))
+            first = jnp.clip(carry.q_cmd + table[best], limits[:, 0], limits[:, 1])
             commanded = obs["suction"][0] > 0.5
+            switch = suction != commanded
             suction_action = jnp.where(suction, ctl.suction_on_action(n), ctl.suction_off_action(n))
-            action = jnp.where(suction != commanded, suction_action, joint_action)
+            action = jnp.where(switch, suction_action, best)
+            carry = carry._replace(
+                q_cmd=jnp.where(switch, carry.q_cmd, first),
+                stuck=~switch & (best == 0),
+            )
             return action.astype(jnp.int32), carry
 
     return Policy(init=init, apply=apply)

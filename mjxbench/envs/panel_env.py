@@ -90,8 +90,10 @@ class PanelEnv(brax_base.Env):
         self._weld = m.equality("suction").id
         self._force_adr = int(m.sensor_adr[m.sensor("wrist_force").id])
         self._torque_adr = int(m.sensor_adr[m.sensor("wrist_torque").id])
+        # MuJoCo may swap a pair's geoms when compiling: take whichever side is not the piece.
+        target_pairs = [i for i in range(m.npair) if m.pair(i).name.startswith("target_")]
         self._target_geoms = np.array(
-            [m.pair_geom2[i] for i in range(m.npair) if m.pair(i).name.startswith("target_")]
+            [g for i in target_pairs for g in (m.pair_geom1[i], m.pair_geom2[i]) if g != self._piece_geom]
         )
         source_pos, source_quat = _site_world_pose(task.source)
         self._piece_start = (jnp.asarray(source_pos), jnp.asarray(source_quat))
@@ -281,11 +283,11 @@ class PanelEnv(brax_base.Env):
         jacp, jacr = mjx.jac(self.mjx_model, d, d.site_xpos[self._cup_site], self._cup_body)
         return jnp.concatenate([jacp.T, jacr.T])[:, : self.n_joints]
 
-    def site_jacobian_at(self, q: jax.Array) -> jnp.ndarray:
-        """The cup site's 6 x n Jacobian at arm configuration q (kinematics only, for planners)."""
+    def site_pose_at(self, q: jax.Array) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """The cup site's world (pos, quat) at arm configuration q (forward kinematics, for planners)."""
         d = self._data0.replace(qpos=self._data0.qpos.at[: self.n_joints].set(q))
-        d = mjx.com_pos(self.mjx_model, mjx.kinematics(self.mjx_model, d))
-        return self._site_jacobian(d)
+        d = mjx.kinematics(self.mjx_model, d)
+        return d.site_xpos[self._cup_site], mat_to_quat(d.site_xmat[self._cup_site])
 
     def _touching(self, d: mjx.Data) -> jnp.ndarray:
         """The cup's tip lies on the piece's +z face (within touch_distance of it)."""

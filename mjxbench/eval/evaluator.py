@@ -44,8 +44,13 @@ def rollout_keys(seed: int, indices: np.ndarray) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
 
 
-def make_rollout(env, policy: Policy, max_steps: int, record: bool = False):
-    """-> fn(params, key) -> per-rollout outcome dict (and the obs/action trajectory if record)."""
+def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None):
+    """-> fn(params, key) -> per-rollout outcome dict, and with `record` the trajectory.
+
+    The trajectory holds, per step, the observation the policy saw, its action, the metrics after
+    the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
+    (e.g. camera images rendered from the MJX data).
+    """
 
     def rollout(params, key):
         k_reset, k_init, k_run = jax.random.split(key, 3)
@@ -62,7 +67,11 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False):
             )
             done_now = (next_state.done > 0) | (next_state.metrics["align"] > 0)
             length = jnp.where(finished, length, length + 1)
-            out = (state.obs, action, next_state.metrics) if record else None
+            out = None
+            if record:
+                out = {"obs": state.obs, "action": action, "metrics": next_state.metrics, "valid": ~finished}
+                if observe is not None:
+                    out["observed"] = observe(state)
             return (next_state, carry, length, finished | done_now), out
 
         init = (state, carry, jnp.zeros((), jnp.int32), jnp.zeros((), bool))

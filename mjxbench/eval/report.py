@@ -353,3 +353,21 @@ def _save(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def format_result_row(result: Mapping[str, Any]) -> str:
+    """A small printable table of one evaluator result (per-stage rate and 95% interval)."""
+    lines = [
+        f"{result.get('policy', '?')} on {result['scene']}: {result['n_rollouts']} rollouts, seed {result['seed']}",
+        "| stage | success | 95% CI |",
+        "|---|---|---|",
+    ]
+    for stage in ("pickup", "place", "align"):
+        block = result[stage]
+        lo, hi = block["ci"]
+        lines.append(f"| {stage} | {block['rate']:.1%} | [{lo:.1%}, {hi:.1%}] |")
+    lines.append(
+        f"episode length {result['episode_length']:.1f} steps, peak installation force "
+        f"{result['peak_force']:.1f} N (mean), tolerances {_fmt_tolerances(result['tolerances'])}"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,417 @@
+"""Conditional flow-matching action head (pi0-style) over precomputed backbone features.
+
+The head sees a *conditioning* dict of per-sample arrays (any leading batch shape):
+
+===============  =========================  ==========================================
+key              shape                      meaning
+===============  =========================  ==========================================
+``agent_image``  (..., image_dim)           pooled agent-view image features
+``wrist_image``  (..., image_dim)           pooled wrist-camera features (``use_wrist``)
+``instruction``  (..., text_dim)            sentence embedding of the instruction
+``state``        (..., state_dim)           proprioception, normalised
+``prev_action``  (..., action_dim)          action executed at the previous step
+                                            (zeros at episode start), normalised
+``phase``        (...,) int                 subtask label (only when ``num_phases``;
+                                            optional at inference, predicted if absent)
+===============  =========================  ==========================================
+
+and produces an action chunk ``(..., horizon, action_dim)`` in normalised units.
+
+Flow-matching conventions are openpi's pi0: ``t ~ Beta(1.5, 1) * 0.999 + 0.001``,
+``x_t = t * noise + (1 - t) * actions``, the network regresses ``u = noise - actions``, and
+sampling integrates from pure noise at t=1 to t=0 with Euler steps ``dt = -1/N``.
+
+Architecture: every conditioning input becomes one token (its own projection, so no type
+embedding is needed); the H noisy action tokens are fused with a sin/cos time embedding (pi0's
+action-time MLP) and a transformer runs over ``[cond tokens | action tokens]`` with a prefix mask:
+cond tokens attend only to each other, action tokens attend to everything (pi0's block mask).
+Attention uses plain 2-D Dense kernels so that ``lora.py`` can adapt every projection.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+Params = Any
+
+# openpi pi0 (pi0.py: sample_time / posemb_sincos).
+TIME_BETA_A = 1.5  # t ~ Beta(1.5, 1): biased towards t=1 (noisier inputs)
+TIME_MIN = 0.001
+TIME_MIN_PERIOD = 4e-3
+TIME_MAX_PERIOD = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowHeadConfig:
+    """Sizes of the head. Defaults: ~1M parameters, openpi's horizon 50 and 10 Euler steps."""
+
+    action_dim: int = 7  # [dx, dy, dz, drx, dry, drz, suction] (ee_delta action space)
+    horizon: int = 50
+    image_dim: int = 1280  # EfficientNet-Lite0 pooled features
+    text_dim: int = 384  # all-MiniLM-L6-v2 sentence embedding
+    state_dim: int = 9  # proprioception: panel_env obs "ee" (7) + "suction" (2)
+    use_wrist: bool = True
+    num_phases: int = 0  # > 0: phase classifier + phase-conditioned chunk (pi0.5 style)
+    phase_loss_weight: float = 1.0
+    width: int = 128
+    depth: int = 4
+    num_heads: int = 4
+    mlp_dim: int = 256
+    num_steps: int = 10
+
+    def __post_init__(self):
+        for name in (
+            "action_dim",
+            "horizon",
+            "image_dim",
+            "text_dim",
+            "state_dim",
+            "width",
+            "depth",
+            "num_heads",
+            "mlp_dim",
+            "num_steps",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"FlowHeadConfig.{name}={value!r}: must be a positive int.")
+        if self.width % (2 * self.num_heads):
+            raise ValueError(
+                f"FlowHeadConfig.width={self.width} must be divisible by 2 * num_heads="
+                f"{2 * self.num_heads} (even head size for attention, even sin/cos split)."
+            )
+        if self.num_phases < 0 or self.num_phases == 1:
+            raise ValueError(f"FlowHeadConfig.num_phases={self.num_phases}: use 0 (no phase head) or >= 2.")
+        if self.phase_loss_weight < 0:
+            raise ValueError(f"FlowHeadConfig.phase_loss_weight={self.phase_loss_weight}: must be >= 0.")
+
+    @property
+    def feature_dims(self) -> dict[str, int]:
+        """Expected last-axis size of each float conditioning input, in token order."""
+        dims = {"agent_image": self.image_dim}
+        if self.use_wrist:
+            dims["wrist_image"] = self.image_dim
+        dims.update(instruction=self.text_dim, state=self.state_dim, prev_action=self.action_dim)
+        return dims
+
+
+def check_cond(cfg: FlowHeadConfig, cond: Mapping[str, jax.Array]) -> tuple[int, ...]:
+    """Validates the conditioning dict (at trace time) and returns its batch shape."""
+    missing = [k for k in cfg.feature_dims if k not in cond]
+    if missing:
+        raise ValueError(
+            f"conditioning is missing {missing}; got keys {sorted(cond)}. The head "
+            f"(use_wrist={cfg.use_wrist}) needs {list(cfg.feature_dims)}."
+        )
+    batch_shape = tuple(cond["state"].shape[:-1])
+    for key, dim in cfg.feature_dims.items():
+        shape = tuple(cond[key].shape)
+        if shape != (*batch_shape, dim):
+            raise ValueError(
+                f"conditioning[{key!r}] has shape {shape}; expected {(*batch_shape, dim)} "
+                f"(batch shape taken from 'state', last axis from FlowHeadConfig)."
+            )
+    if "phase" in cond and tuple(cond["phase"].shape) != batch_shape:
+        raise ValueError(f"conditioning['phase'] has shape {tuple(cond['phase'].shape)}; expected {batch_shape}.")
+    return batch_shape
+
+
+def posemb_sincos(t: jax.Array, dim: int) -> jax.Array:
+    """openpi's sin/cos embedding of a scalar in [0, 1]: periods from 4e-3 to 4."""
+    fraction = jnp.linspace(0.0, 1.0, dim // 2)
+    period = TIME_MIN_PERIOD * (TIME_MAX_PERIOD / TIME_MIN_PERIOD) ** fraction
+    angle = t[..., None] / period * (2 * jnp.pi)
+    return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+def prefix_mask(num_prefix: int, num_suffix: int, causal_suffix: bool) -> jax.Array:
+    """Boolean (N, N) attention mask, True = may attend.
+
+    The prefix (conditioning) is bidirectional and blind to the suffix, so its activations do
+    not depend on the actions; the suffix sees the prefix and either all of itself (flow head)
+    or only earlier positions (autoregressive tokens).
+    """
+    n = num_prefix + num_suffix
+    q = np.arange(n)[:, None]
+    k = np.arange(n)[None, :]
+    suffix_sees = (k <= q) if causal_suffix else np.ones((n, n), bool)
+    return jnp.asarray(np.where(q < num_prefix, k < num_prefix, (k < num_prefix) | suffix_sees))
+
+
+class Attention(nn.Module):
+    width: int
+    num_heads: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        head_dim = self.width // self.num_heads
+        qkv = nn.Dense(3 * self.width, name="qkv")(x)
+        q, k, v = jnp.split(qkv.reshape(*x.shape[:-1], 3 * self.num_heads, head_dim), 3, axis=-2)
+        logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(head_dim)
+        logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
+        out = jnp.einsum("...hqk,...khd->...qhd", jax.nn.softmax(logits, axis=-1), v)
+        return nn.Dense(self.width, name="out")(out.reshape(*x.shape[:-1], self.width))
+
+
+class Transformer(nn.Module):
+    """Pre-LayerNorm transformer over a token sequence with an explicit attention mask."""
+
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        for i in range(self.depth):
+            x = x + Attention(self.width, self.num_heads, name=f"attn_{i}")(nn.LayerNorm(name=f"ln_attn_{i}")(x), mask)
+            h = nn.Dense(self.mlp_dim, name=f"mlp_in_{i}")(nn.LayerNorm(name=f"ln_mlp_{i}")(x))
+            x = x + nn.Dense(self.width, name=f"mlp_out_{i}")(nn.gelu(h))
+        return nn.LayerNorm(name="ln_final")(x)
+
+
+class ObservationEncoder(nn.Module):
+    """One width-sized token per conditioning input: (..., num_inputs, width)."""
+
+    cfg: FlowHeadConfig
+
+    @nn.compact
+    def __call__(self, cond: Mapping[str, jax.Array]) -> jax.Array:
+        tokens = []
+        for key in self.cfg.feature_dims:
+            x = cond[key].astype(jnp.float32)
+            if key in ("agent_image", "wrist_image", "instruction"):
+                # Backbone features are unnormalised (pooled ReLU6 maps, unit-norm sentences);
+                # LayerNorm puts them on the scale the projection expects.
+                x = nn.LayerNorm(name=f"ln_{key}")(x)
+            tokens.append(nn.Dense(self.cfg.width, name=f"proj_{key}")(x))
+        return jnp.stack(tokens, axis=-2)
+
+
+class FlowHead(nn.Module):
+    """Velocity field v(x_t, t | cond) and, with ``num_phases``, a phase classifier."""
+
+    cfg: FlowHeadConfig
+
+    def setup(self):
+        c = self.cfg
+        self.encoder = ObservationEncoder(c)
+        self.action_in = nn.Dense(c.width)
+        self.action_time_in = nn.Dense(c.width)
+        self.action_time_out = nn.Dense(c.width)
+        self.action_pos = self.param("action_pos", nn.initializers.normal(0.02), (c.horizon, c.width))
+        self.trunk = Transformer(c.width, c.depth, c.num_heads, c.mlp_dim)
+        self.action_out = nn.Dense(c.action_dim)
+        if c.num_phases:
+            self.phase_hidden = nn.Dense(c.width)
+            self.phase_out = nn.Dense(c.num_phases)
+            self.phase_embed = nn.Embed(c.num_phases, c.width)
+
+    def encode(self, cond):
+        return self.encoder(cond)
+
+    def phase_logits(self, obs_tokens):
+        # Reads the observation tokens before any phase token exists: "reason, then act".
+        flat = obs_tokens.reshape(*obs_tokens.shape[:-2], -1)
+        return self.phase_out(nn.gelu(self.phase_hidden(flat)))
+
+    def context(self, obs_tokens, phase=None):
+        if not self.cfg.num_phases:
+            return obs_tokens
+        return jnp.concatenate([obs_tokens, self.phase_embed(phase)[..., None, :]], axis=-2)
+
+    def velocity(self, ctx, x_t, t):
+        c = self.cfg
+        time_emb = jnp.broadcast_to(posemb_sincos(t, c.width)[..., None, :], (*x_t.shape[:-1], c.width))
+        a = self.action_in(x_t)
+        a = self.action_time_out(nn.swish(self.action_time_in(jnp.concatenate([a, time_emb], -1))))
+        a = a + self.action_pos
+        num_ctx = ctx.shape[-2]
+        out = self.trunk(jnp.concatenate([ctx, a], axis=-2), prefix_mask(num_ctx, c.horizon, False))
+        return self.action_out(out[..., num_ctx:, :])
+
+    def __call__(self, cond, x_t, t):
+        obs = self.encode(cond)
+        if self.cfg.num_phases:
+            logits = self.phase_logits(obs)
+            return self.velocity(self.context(obs, jnp.argmax(logits, -1)), x_t, t), logits
+        return self.velocity(obs, x_t, t), None
+
+
+def init_flow_head(cfg: FlowHeadConfig, key: jax.Array) -> Params:
+    """Initial parameters (the Flax 'params' collection) of ``FlowHead(cfg)``."""
+    cond = {k: jnp.zeros((1, d)) for k, d in cfg.feature_dims.items()}
+    x = jnp.zeros((1, cfg.horizon, cfg.action_dim))
+    return FlowHead(cfg).init(key, cond, x, jnp.ones((1,)))["params"]
+
+
+def sample_time(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Flow time ``Beta(1.5, 1) * 0.999 + 0.001`` (openpi's pi0)."""
+    # Beta(a, 1) has CDF t^a, so u^(1/a) samples it exactly without jax.random.beta's gamma
+    # rejection loops (which dominated this loss's compile time on CPU).
+    u = jax.random.uniform(key, shape)
+    return u ** (1.0 / TIME_BETA_A) * (1 - TIME_MIN) + TIME_MIN
+
+
+def _check_actions(cfg: FlowHeadConfig, actions: jax.Array, batch_shape: tuple[int, ...]):
+    expected = (*batch_shape, cfg.horizon, cfg.action_dim)
+    if tuple(actions.shape) != expected:
+        raise ValueError(
+            f"batch['actions'] has shape {tuple(actions.shape)}; expected {expected} "
+            "(batch shape of the conditioning, FlowHeadConfig.horizon, action_dim)."
+        )
+
+
+def flow_matching_loss(
+    params: Params, cfg: FlowHeadConfig, batch: Mapping[str, Any], key: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Flow-matching MSE (+ phase cross-entropy when ``num_phases``) on a normalised batch.
+
+    ``batch = {"cond": conditioning dict, "actions": (..., horizon, action_dim)}``; with phases,
+    ``cond["phase"]`` holds the labels and also teacher-forces the phase token.
+    """
+    cond, actions = batch["cond"], batch["actions"]
+    batch_shape = check_cond(cfg, cond)
+    _check_actions(cfg, actions, batch_shape)
+    if cfg.num_phases and "phase" not in cond:
+        raise ValueError(
+            f"num_phases={cfg.num_phases}: training needs integer phase labels in "
+            "batch['cond']['phase'] (shape = batch shape)."
+        )
+    noise_key, time_key = jax.random.split(key)
+    noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
+    t = sample_time(time_key, batch_shape)
+    x_t = t[..., None, None] * noise + (1 - t[..., None, None]) * actions
+    target = noise - actions
+
+    model = FlowHead(cfg)
+    variables = {"params": params}
+    obs = model.apply(variables, cond, method=FlowHead.encode)
+    metrics = {}
+    loss = 0.0
+    phase = None
+    if cfg.num_phases:
+        phase = cond["phase"].astype(jnp.int32)
+        logits = model.apply(variables, obs, method=FlowHead.phase_logits)
+        ce = -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(logits), phase[..., None], -1))
+        metrics["phase_ce"] = ce
+        metrics["phase_acc"] = jnp.mean(jnp.argmax(logits, -1) == phase)
+        loss = cfg.phase_loss_weight * ce
+    ctx = model.apply(variables, obs, phase, method=FlowHead.context)
+    v = model.apply(variables, ctx, x_t, t, method=FlowHead.velocity)
+    mse = jnp.mean(jnp.square(v - target))
+    metrics["flow_mse"] = mse
+    loss = loss + mse
+    metrics["loss"] = loss
+    return loss, metrics
+
+
+def predict_phase(params: Params, cfg: FlowHeadConfig, cond: Mapping[str, jax.Array]) -> jax.Array:
+    """Phase logits ``(..., num_phases)`` from the conditioning (its 'phase' key is ignored)."""
+    if not cfg.num_phases:
+        raise ValueError("predict_phase needs FlowHeadConfig.num_phases >= 2 (it is 0).")
+    check_cond(cfg, cond)
+    model = FlowHead(cfg)
+    obs = model.apply({"params": params}, cond, method=FlowHead.encode)
+    return model.apply({"params": params}, obs, method=FlowHead.phase_logits)
+
+
+def sample_actions(
+    params: Params,
+    cfg: FlowHeadConfig,
+    cond: Mapping[str, jax.Array],
+    key: jax.Array,
+    num_steps: int | None = None,
+) -> jax.Array:
+    """Euler-integrates the flow from noise (t=1) to an action chunk (t=0).
+
+    Returns ``(*batch_shape, horizon, action_dim)`` normalised actions. With phases, the phase
+    token is ``cond["phase"]`` when given, else the classifier's argmax.
+    """
+    steps = cfg.num_steps if num_steps is None else num_steps
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"num_steps={steps!r}: must be a positive int.")
+    batch_shape = check_cond(cfg, cond)
+    model = FlowHead(cfg)
+    variables = {"params": params}
+    obs = model.apply(variables, cond, method=FlowHead.encode)
+    phase = None
+    if cfg.num_phases:
+        if "phase" in cond:
+            phase = cond["phase"].astype(jnp.int32)
+        else:
+            logits = model.apply(variables, obs, method=FlowHead.phase_logits)
+            phase = jnp.argmax(logits, -1)
+    ctx = model.apply(variables, obs, phase, method=FlowHead.context)
+    dt = -1.0 / steps
+
+    def euler(i, x):
+        t = jnp.full(batch_shape, 1.0 + i * dt)
+        return x + dt * model.apply(variables, ctx, x, t, method=FlowHead.velocity)
+
+    noise = jax.random.normal(key, (*batch_shape, cfg.horizon, cfg.action_dim))
+    return jax.lax.fori_loop(0, steps, euler, noise)
+
+
+@struct.dataclass
+class Normalizer:
+    """Affine per-dimension normaliser ``(x - center) / scale``; a pytree stored with params.
+
+    ``mean_std`` maps the mean to 0 and one std to 1; ``quantile`` (openpi's choice for
+    actions) maps the 1st/99th percentiles to -1/+1.
+    """
+
+    center: jax.Array
+    scale: jax.Array
+
+    EPS = 1e-6  # openpi's guard for constant dimensions (e.g. a never-used suction channel)
+
+    @classmethod
+    def identity(cls, dim: int) -> Normalizer:
+        return cls(center=jnp.zeros((dim,)), scale=jnp.ones((dim,)))
+
+    @classmethod
+    def from_mean_std(cls, mean, std) -> Normalizer:
+        mean, std = jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32)
+        return cls(center=mean, scale=std + cls.EPS)
+
+    @classmethod
+    def from_quantiles(cls, q01, q99) -> Normalizer:
+        q01, q99 = jnp.asarray(q01, jnp.float32), jnp.asarray(q99, jnp.float32)
+        if bool(jnp.any(q99 < q01)):
+            raise ValueError(f"from_quantiles: q99 {q99} is below q01 {q01} somewhere; swap them.")
+        half = (q99 - q01 + cls.EPS) / 2
+        return cls(center=q01 + half, scale=half)
+
+    @classmethod
+    def fit(cls, data, mode: str = "quantile") -> Normalizer:
+        """Statistics over every axis but the last of ``data`` (e.g. all steps of all episodes)."""
+        x = np.asarray(data, np.float64).reshape(-1, np.shape(data)[-1])
+        if mode == "mean_std":
+            return cls.from_mean_std(x.mean(0), x.std(0))
+        if mode == "quantile":
+            return cls.from_quantiles(np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0))
+        raise ValueError(f"Normalizer.fit: mode={mode!r}; use 'quantile' or 'mean_std'.")
+
+    def normalize(self, x: jax.Array) -> jax.Array:
+        return (x - self.center) / self.scale
+
+    def unnormalize(self, x: jax.Array) -> jax.Array:
+        return x * self.scale + self.center
+
+
+def normalize_batch(batch: Mapping[str, Any], state_norm: Normalizer, action_norm: Normalizer) -> dict[str, Any]:
+    """Puts a raw training batch in the units the heads train on (state, prev_action, actions)."""
+    cond = dict(batch["cond"])
+    cond["state"] = state_norm.normalize(cond["state"])
+    cond["prev_action"] = action_norm.normalize(cond["prev_action"])
+    return {**batch, "cond": cond, "actions": action_norm.normalize(batch["actions"])}

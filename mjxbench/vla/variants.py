@@ -1,0 +1,243 @@
+"""The paper's three VLA-style heads behind one interface, and a receding-horizon policy.
+
+- ``pi0``: both cameras, continuous flow-matching chunk (``flow_head.FlowHead``).
+- ``pi05``: pi0 plus "reason then act": a classifier predicts the subtask phase from the
+  observation and the chunk is conditioned on that phase's embedding (teacher-forced labels in
+  training, the classifier's argmax at inference). Default phases: 0 reach, 1 pickup/lift,
+  2 transport, 3 place/insert, 4 release/retreat.
+- ``openvla``: agent view only; each action dimension is one of 256 uniform bins over [-1, 1]
+  (normalised units) and the 7 tokens of a single step are decoded autoregressively (causal
+  over dimensions, as OpenVLA's language model emits them) with cross-entropy / argmax.
+
+Every variant: ``init(key) -> params``, ``loss(params, batch, key) -> (loss, metrics)`` on a
+normalised batch (``flow_head.normalize_batch``), ``predict_chunk(params, cond, key) ->
+(..., horizon, action_dim)`` normalised actions for any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mjxbench.vla.flow_head import (
+    FlowHeadConfig,
+    Normalizer,
+    ObservationEncoder,
+    Params,
+    Transformer,
+    check_cond,
+    flow_matching_loss,
+    init_flow_head,
+    prefix_mask,
+    sample_actions,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowVariant:
+    """pi0 / pi05: flow-matching chunk head (phases on when ``config.num_phases``)."""
+
+    name: str
+    config: FlowHeadConfig
+
+    def init(self, key: jax.Array) -> Params:
+        return init_flow_head(self.config, key)
+
+    def loss(self, params, batch, key):
+        return flow_matching_loss(params, self.config, batch, key)
+
+    def predict_chunk(self, params, cond, key):
+        return sample_actions(params, self.config, cond, key)
+
+
+def action_to_tokens(x: jax.Array, num_bins: int) -> jax.Array:
+    """Uniform bins over [-1, 1]; values outside are clipped (OpenVLA's convention)."""
+    idx = jnp.floor((jnp.clip(x, -1.0, 1.0) + 1.0) * (num_bins / 2.0)).astype(jnp.int32)
+    return jnp.clip(idx, 0, num_bins - 1)
+
+
+def tokens_to_action(tokens: jax.Array, num_bins: int) -> jax.Array:
+    """Bin centres, so a round trip is off by at most half a bin (1 / num_bins)."""
+    return (tokens.astype(jnp.float32) + 0.5) * (2.0 / num_bins) - 1.0
+
+
+class TokenActionHead(nn.Module):
+    """Logits ``(..., action_dim, num_bins)`` of each action token given the earlier ones."""
+
+    cfg: FlowHeadConfig
+    num_bins: int
+
+    @nn.compact
+    def __call__(self, cond, input_tokens):
+        c = self.cfg
+        obs = ObservationEncoder(c, name="encoder")(cond)
+        # Id num_bins is the start token that precedes the first dimension.
+        x = nn.Embed(self.num_bins + 1, c.width, name="token_embed")(input_tokens)
+        x = x + self.param("token_pos", nn.initializers.normal(0.02), (c.action_dim, c.width))
+        n = obs.shape[-2]
+        trunk = Transformer(c.width, c.depth, c.num_heads, c.mlp_dim, name="trunk")
+        out = trunk(jnp.concatenate([obs, x], -2), prefix_mask(n, c.action_dim, True))
+        return nn.Dense(self.num_bins, name="logits")(out[..., n:, :])
+
+
+def _shift_right(tokens: jax.Array, start: int) -> jax.Array:
+    start_col = jnp.full((*tokens.shape[:-1], 1), start, tokens.dtype)
+    return jnp.concatenate([start_col, tokens[..., :-1]], -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenVariant:
+    """openvla: one-step (chunk 1) discretised actions, autoregressive over dimensions."""
+
+    name: str
+    config: FlowHeadConfig
+    num_bins: int = 256
+
+    def __post_init__(self):
+        if self.config.horizon != 1:
+            raise ValueError(f"{self.name}: horizon={self.config.horizon}; OpenVLA predicts 1 step.")
+        if self.num_bins < 2:
+            raise ValueError(f"{self.name}: num_bins={self.num_bins}; need >= 2.")
+
+    @property
+    def module(self) -> TokenActionHead:
+        return TokenActionHead(self.config, self.num_bins)
+
+    def init(self, key: jax.Array) -> Params:
+        cond = {k: jnp.zeros((1, d)) for k, d in self.config.feature_dims.items()}
+        tokens = jnp.zeros((1, self.config.action_dim), jnp.int32)
+        return self.module.init(key, cond, tokens)["params"]
+
+    def loss(self, params, batch, key):
+        # Teacher forcing is deterministic: the key is unused.
+        del key
+        cond, actions = batch["cond"], batch["actions"]
+        batch_shape = check_cond(self.config, cond)
+        expected = (*batch_shape, 1, self.config.action_dim)
+        if tuple(actions.shape) != expected:
+            raise ValueError(f"batch['actions'] has shape {tuple(actions.shape)}; expected {expected}.")
+        target = action_to_tokens(actions[..., 0, :], self.num_bins)
+        logits = self.module.apply({"params": params}, cond, _shift_right(target, self.num_bins))
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), target[..., None], -1)
+        loss = -jnp.mean(logp)
+        acc = jnp.mean(jnp.argmax(logits, -1) == target)
+        return loss, {"loss": loss, "token_ce": loss, "token_acc": acc}
+
+    def predict_chunk(self, params, cond, key):
+        # Greedy argmax decode is deterministic: the key is unused.
+        del key
+        batch_shape = check_cond(self.config, cond)
+        dims = self.config.action_dim
+
+        def decode(d, tokens):
+            logits = self.module.apply({"params": params}, cond, _shift_right(tokens, self.num_bins))
+            return tokens.at[..., d].set(jnp.argmax(jnp.take(logits, d, axis=-2), -1))
+
+        tokens = jax.lax.fori_loop(0, dims, decode, jnp.zeros((*batch_shape, dims), jnp.int32))
+        return tokens_to_action(tokens, self.num_bins)[..., None, :]
+
+
+Variant = FlowVariant | TokenVariant
+
+# Per variant: defaults it sets, and fields fixed by what the variant is.
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "pi0": {},
+    "pi05": {"num_phases": 5},
+    "openvla": {"use_wrist": False, "horizon": 1},
+}
+_FIXED: dict[str, dict[str, Any]] = {
+    "pi0": {"num_phases": 0},
+    "pi05": {},
+    "openvla": {"horizon": 1, "num_phases": 0},
+}
+VARIANT_NAMES = tuple(_DEFAULTS)
+
+
+def make_variant(name: str, **overrides) -> Variant:
+    """Builds a variant; overrides are ``FlowHeadConfig`` fields (and ``num_bins`` for openvla)."""
+    if name not in _DEFAULTS:
+        raise ValueError(f"unknown VLA variant {name!r}; valid names: {list(VARIANT_NAMES)}.")
+    extra = {"num_bins"} if name == "openvla" else set()
+    valid = {f.name for f in dataclasses.fields(FlowHeadConfig)} | extra
+    unknown = sorted(set(overrides) - valid)
+    if unknown:
+        raise ValueError(f"make_variant({name!r}): unknown overrides {unknown}; valid: {sorted(valid)}.")
+    for key, value in _FIXED[name].items():
+        if key in overrides and overrides[key] != value:
+            raise ValueError(
+                f"make_variant({name!r}): {key}={overrides[key]!r} changes what the variant is "
+                f"({name} has {key}={value!r}); pick another variant instead."
+            )
+    fields = {**_DEFAULTS[name], **overrides}
+    if name == "pi05" and fields["num_phases"] < 2:
+        raise ValueError(f"pi05 needs num_phases >= 2 (got {fields['num_phases']}); use pi0 for none.")
+    head_fields = {k: v for k, v in fields.items() if k not in extra}
+    config = FlowHeadConfig(**head_fields)
+    if name == "openvla":
+        return TokenVariant(name, config, **{k: fields[k] for k in extra & set(fields)})
+    return FlowVariant(name, config)
+
+
+def make_policy_params(
+    variant: Variant, model: Params, state_norm: Normalizer, action_norm: Normalizer
+) -> dict[str, Any]:
+    """The pytree a chunked policy runs on (and a checkpoint stores): weights + normalisers."""
+    c = variant.config
+    for label, norm, dim in (("state_norm", state_norm, c.state_dim), ("action_norm", action_norm, c.action_dim)):
+        if norm.center.shape != (dim,):
+            raise ValueError(f"{label} has {norm.center.shape} statistics; the variant expects ({dim},).")
+    return {"model": model, "state_norm": state_norm, "action_norm": action_norm}
+
+
+def make_chunked_policy(
+    variant: Variant, replan_every: int
+) -> tuple[Callable[..., tuple[jax.Array, dict]], Callable[..., dict]]:
+    """Receding-horizon control: predict a chunk, execute its first ``replan_every`` actions.
+
+    Returns ``(policy_fn, init_carry)``. ``policy_fn(policy_params, obs_features, carry, key) ->
+    (action, new_carry)`` takes raw ``state`` plus the image/text features in
+    ``obs_features`` and returns a raw (unnormalised) action; ``policy_params`` comes from
+    ``make_policy_params``. ``init_carry(batch_shape=())`` gives the episode-start carry: the
+    current normalised chunk, a scalar step counter and the previous raw action.
+
+    A leading batch shape in ``obs_features`` runs all environments in lockstep with one real
+    ``lax.cond`` branch; under ``vmap`` the cond becomes a select that predicts every step.
+    """
+    c = variant.config
+    if not isinstance(replan_every, int) or not 1 <= replan_every <= c.horizon:
+        raise ValueError(
+            f"replan_every={replan_every!r}: must be an int in [1, horizon={c.horizon}] "
+            f"({variant.name} predicts {c.horizon} steps per chunk)."
+        )
+    obs_keys = [k for k in c.feature_dims if k != "prev_action"]
+
+    def init_carry(batch_shape: tuple[int, ...] = ()) -> dict:
+        return {
+            "chunk": jnp.zeros((*batch_shape, c.horizon, c.action_dim)),
+            "step": jnp.zeros((), jnp.int32),
+            "prev_action": jnp.zeros((*batch_shape, c.action_dim)),
+        }
+
+    def policy_fn(policy_params: Mapping[str, Any], obs_features: Mapping[str, jax.Array], carry, key):
+        missing = [k for k in obs_keys if k not in obs_features]
+        if missing:
+            raise ValueError(f"obs_features is missing {missing}; {variant.name} needs {obs_keys}.")
+        state_norm, action_norm = policy_params["state_norm"], policy_params["action_norm"]
+        cond = {k: obs_features[k] for k in obs_keys}
+        cond["state"] = state_norm.normalize(obs_features["state"])
+        cond["prev_action"] = action_norm.normalize(carry["prev_action"])
+        offset = carry["step"] % replan_every
+        chunk = jax.lax.cond(
+            offset == 0,
+            lambda: variant.predict_chunk(policy_params["model"], cond, key),
+            lambda: carry["chunk"],
+        )
+        action = action_norm.unnormalize(jnp.take(chunk, offset, axis=-2))
+        return action, {"chunk": chunk, "step": carry["step"] + 1, "prev_action": action}
+
+    return policy_fn, init_carry

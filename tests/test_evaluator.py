@@ -1,0 +1,128 @@
+"""The evaluator on policies whose answer is known, and its seeding / chunking / sharding contract."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjxbench.demos.expert import make_expert
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import EvalConfig, Evaluator, rollout_keys
+from mjxbench.policies import Policy, noop_policy, random_policy
+
+N, STEPS = 8, 100
+EXPERT, NOOP, RANDOM, EXPERT_IF_RIGHT = range(4)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("desk", perturbation="paper")
+
+
+def switch_policy(env):
+    """One compiled program for four behaviours: params picks expert, noop, random, or the expert
+    only in rollouts whose panel starts right of nominal (a known subset of the seeds)."""
+    expert, noop, rand = make_expert(env), noop_policy(env), random_policy(env)
+    x0 = float(env._piece_start[0][0])
+
+    def init(params, obs, key):
+        return {"expert": expert.init(None, obs, key), "right": obs["object"][0] > x0}
+
+    def apply(params, obs, carry, key):
+        a_exp, c_exp = expert.apply(None, obs, carry["expert"], key)
+        a_noop, _ = noop.apply(None, obs, None, key)
+        a_rand, _ = rand.apply(None, obs, None, key)
+        conditional = jnp.where(carry["right"], a_exp, a_noop)
+        action = jnp.stack([a_exp, a_noop, a_rand, conditional])[params]
+        return action, {**carry, "expert": c_exp}
+
+    return Policy(init, apply)
+
+
+@pytest.fixture(scope="module")
+def evaluator(env):
+    return Evaluator(env, switch_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS))
+
+
+def test_expert_succeeds_and_baselines_do_not(evaluator):
+    expert = evaluator.evaluate(jnp.int32(EXPERT))
+    assert expert["place"]["rate"] >= 0.85 and expert["align"]["rate"] >= 0.85
+    assert expert["episode_length"] < STEPS
+    for mode in (NOOP, RANDOM):
+        r = evaluator.evaluate(jnp.int32(mode))
+        assert r["place"]["rate"] == 0.0 and r["align"]["rate"] == 0.0
+        assert r["place"]["ci"][0] == 0.0 and 0.0 < r["place"]["ci"][1] < 0.5
+
+
+def test_known_subset_gives_its_rate(env, evaluator):
+    keys = rollout_keys(0, np.arange(N))
+    # The evaluator's own key split: reset uses the first of three.
+    starts = jax.vmap(lambda k: env.reset(jax.random.split(k, 3)[0]).obs["object"][0])(keys)
+    right = np.asarray(starts) > float(env._piece_start[0][0])
+    assert 0 < right.sum() < N
+    r = evaluator.evaluate(jnp.int32(EXPERT_IF_RIGHT))
+    np.testing.assert_array_equal(r["per_rollout"]["place"], right & np.asarray(
+        evaluator.evaluate(jnp.int32(EXPERT))["per_rollout"]["place"]))
+    assert r["place"]["rate"] == pytest.approx(np.mean(r["per_rollout"]["place"]))
+
+
+def test_same_seed_same_json_and_seeds_differ(env, evaluator):
+    a = json.dumps(evaluator.evaluate(jnp.int32(RANDOM)), sort_keys=True)
+    b = json.dumps(evaluator.evaluate(jnp.int32(RANDOM)), sort_keys=True)
+    assert a == b
+    keys = np.asarray(rollout_keys(0, np.arange(N)))
+    assert len({tuple(k) for k in keys}) == N
+
+
+def test_chunks_match_unsplit(env, evaluator):
+    chunked = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, chunk_size=3))
+    assert chunked.chunk == 3
+    whole = evaluator.outcomes(jnp.int32(EXPERT))
+    split = chunked.outcomes(jnp.int32(EXPERT))
+    _assert_same_outcomes(whole, split)
+
+
+def _assert_same_outcomes(a, b, atol=1e-2):
+    """Stage outcomes and lengths exactly; floats closely (XLA may vectorise other batch sizes
+    differently, so continuous values can differ in the last bits and drift over an episode)."""
+    for k in a:
+        if np.asarray(a[k]).dtype.kind in "bi":
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+        else:
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-3, atol=atol, err_msg=k)
+
+
+def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
+    """Sharding the rollouts over 2 CPU devices gives the same per-rollout outcomes."""
+    script = textwrap.dedent(
+        f"""
+        import os, json
+        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        import mjxbench, jax, jax.numpy as jnp
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/mjxbench/jax"))
+        assert jax.local_device_count() == 2
+        from mjxbench.envs import make
+        from mjxbench.eval.evaluator import EvalConfig, Evaluator
+        from mjxbench.policies import random_policy
+        env = make("desk", perturbation="paper")
+        ev = Evaluator(env, random_policy(env), EvalConfig(n_rollouts={N}, seed=0, max_steps=20, devices=2))
+        out = ev.outcomes(None)
+        json.dump({{k: v.tolist() for k, v in out.items()}}, open({str(tmp_path / "out.json")!r}, "w"))
+        """
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=900)
+    sharded = json.load(open(tmp_path / "out.json"))
+    single = Evaluator(env, random_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=20)).outcomes(None)
+    _assert_same_outcomes(single, {k: np.asarray(v, dtype=np.asarray(single[k]).dtype) for k, v in sharded.items()})
+
+
+def test_bad_config_is_named():
+    with pytest.raises(ValueError, match="n_rollouts=0"):
+        EvalConfig(n_rollouts=0)
+    with pytest.raises(ValueError, match="chunk_size=0"):
+        EvalConfig(chunk_size=0)
