@@ -27,7 +27,7 @@ class Args:
 
 def main(args: Args) -> None:
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.local_device_count()}")
-    print("| scene | rollouts | steps each | compile + first run (s) | run (s) | env steps/s | expert pickup / place / align |")
+    print("| scene | rollouts | steps each | compile + first run (s) | run (s) | control steps/s | expert pickup / place / align |")
     print("|---|---|---|---|---|---|---|")
     for scene in args.scenes:
         env = make(scene, perturbation="paper")
