@@ -1,0 +1,173 @@
+"""Train the DQN-imitation (or hierarchical) agent on demonstrations, then evaluate it.
+
+    python experiments/train_dqn.py                                  # CPU smoke run, a few minutes
+    python experiments/train_dqn.py --scene desk --agent hrl --demos data/desk100 --seeds 4 --out runs/hrl
+    python experiments/train_dqn.py ... --resume                     # continue a killed run
+
+Without --demos it collects --n-demos scripted-expert demonstrations in the joint_delta action
+space (the actions the agent learns). Then: offline DQN on the demonstrations, online
+epsilon-greedy DQN in --dqn.num-envs vectorised MJX envs, seeds x --dqn.alphas runs vmapped; the
+alpha whose greedy actions agree best with the held-out demonstrations is kept and its seeds are
+evaluated with the batched evaluator (perturbed placements and the fixed one). Writes
+<out>/result.json, <out>/curves.png and orbax checkpoints in <out>/checkpoints (every
+--checkpoint-every chunks and on Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Literal
+
+import tyro
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax
+import numpy as np
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.agents.dqn import DQNConfig, make_trainer, q_policy, run_keys, select_alpha
+from mjxbench.agents.hrl import HRLConfig, make_hrl
+from mjxbench.agents.mlp_bc import overfit_signal
+from mjxbench.agents.networks import demo_steps, load_demos
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.provenance import provenance, write_result_json
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    scene: str = "desk"
+    agent: Literal["dqn", "hrl"] = "dqn"
+    demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
+    n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
+    demo_seed: int = 0
+    seeds: int = 1  # training seeds (each alpha of --dqn.alphas is run with every seed)
+    out: pathlib.Path = pathlib.Path("runs/dqn")
+    resume: bool = False
+    perturbation: str = "paper"
+    episode_steps: int = 150  # online and evaluation episode length (the expert aligns in ~80)
+    eval_rollouts: int = 16  # per seed, perturbed placements (the paper's protocol: 50)
+    fixed_rollouts: int = 1  # at the fixed placement; a greedy policy there is deterministic
+    eval_seed: int = 1000  # evaluation placements, disjoint from the demonstrations' (demo_seed)
+    checkpoint_every: int = 5  # chunks
+    dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, chunk=100)
+    hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
+
+
+def run_meta(args: Args, demo_info: dict, trainer) -> dict:
+    """What a checkpoint must match to be resumed by this run."""
+    config = dataclasses.asdict(args)
+    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every"):
+        config.pop(key)  # evaluation and bookkeeping settings do not change the training state
+    return {
+        "trainer": "train_dqn",
+        "scene": args.scene,
+        "config": config,
+        "demos": demo_info,
+        "network": {"hidden": list(args.dqn.hidden), "dueling": args.dqn.dueling, "num_actions": trainer.net.num_actions,
+                    "heads": trainer.encoder.heads, "input_size": trainer.encoder.size},
+    }
+
+
+def main(args: Args) -> dict:
+    t_start = time.perf_counter()
+    env = make(args.scene, action_space="joint_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
+    n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
+    episodes, demo_info = load_demos(env, args.demos, n_demos, args.demo_seed)
+    if demo_info["action_space"] != "joint_delta":
+        print(f"warning: {args.demos} was collected in {demo_info['action_space']!r}; its joint_delta labels are "
+              "quantised from the recorded motion, not the actions that produced it", file=sys.stderr)
+    steps = demo_steps(episodes)
+    train, val = steps.split(args.dqn.val_fraction, args.demo_seed)
+    print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.action)} training / "
+          f"{len(val.action)} validation steps")
+    hrl_curves = None
+    if args.agent == "hrl":
+        agent = make_hrl(env, args.hrl, args.dqn, train, val, seed=args.demo_seed)
+        trainer, hrl_curves = agent.trainer, agent.subgoal_history
+        print(f"subgoal network: phase accuracy {hrl_curves['val_phase_accuracy'][-1]:.3f}, subgoal position error "
+              f"{hrl_curves['val_subgoal_pos_error'][-1]:.4f} m (validation)")
+    else:
+        trainer = make_trainer(env, args.dqn, train, val)
+
+    seeds = list(range(args.seeds))
+    keys, alphas = run_keys(args.dqn, seeds)
+    state = jax.jit(jax.vmap(trainer.init))(keys, alphas)
+    def chunk(fn):
+        jitted = jax.jit(jax.vmap(fn, in_axes=(0, None, None)))
+        return lambda s: jitted(s, trainer.demo, trainer.val)
+
+    stages = [("offline", chunk(trainer.offline), trainer.offline_chunks), ("online", chunk(trainer.online), trainer.online_chunks)]
+
+    def postfix(stage, row):
+        shown = {"td": np.mean(row["td"]), "val_acc": np.mean(row["val_accuracy"])}
+        if stage == "online":
+            shown["pickup"] = np.nanmean(row["online_pickup"]) if row["episodes"] and np.any(row["episodes"]) else float("nan")
+        return {k: f"{v:.3g}" for k, v in shown.items()}
+
+    meta = run_meta(args, demo_info, trainer)
+    t_train = time.perf_counter()
+    try:
+        state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
+                                            resume=args.resume, every=args.checkpoint_every, postfix=postfix,
+                                            desc=f"{args.agent} {args.scene}")
+    except KeyboardInterrupt:
+        sys.exit(130)
+    train_seconds = time.perf_counter() - t_train
+
+    choice = select_alpha(args.dqn, history[-1]["val_accuracy"], len(seeds))
+    runs = choice["runs"]
+    pick = lambda key: np.asarray([row[key] for row in history], float)[:, runs].mean(1)  # noqa: E731
+    # Overfitting to the demonstrations is read off the offline phase, which fits only them; the
+    # online phase changes the training data itself.
+    offline = np.array([row["stage"] == "offline" for row in history])
+    phase = offline if offline.sum() >= 2 else slice(None)
+    overfit = overfit_signal(pick("train_td")[phase], pick("val_td")[phase])
+    ckpt.plot_history(history, args.out / "curves.png",
+                      {"TD loss": ["train_td", "val_td"], "margin loss": ["train_margin", "val_margin"],
+                       "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
+                      title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
+
+    policy = q_policy(env, trainer.net, trainer.encoder)
+    per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
+    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
+    result = ckpt.evaluate_pooled(evaluator, per_run)
+    random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
+    fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
+    fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
+
+    result.update(
+        policy=args.agent.upper(),
+        n_demos=demo_info["count"],
+        pickup_fixed=fixed["pickup"],
+        fixed=fixed,
+        joint_angle_error=float(pick("val_joint_angle_error")[-1]),
+        overfit=overfit["overfit"],
+        overfit_detail=overfit,
+        alpha=choice,
+        random_policy={s: random_result[s] for s in ("pickup", "place", "align")},
+        demos=demo_info,
+        history=history,
+        train_seconds=train_seconds,
+        wall_seconds=time.perf_counter() - t_start,
+        **({"subgoal_history": hrl_curves} if hrl_curves is not None else {}),
+        **provenance(args),
+    )
+    path = write_result_json(args.out / "result.json", result)
+    pct = lambda block: f"{100 * block['rate']:.0f}% [{100 * block['ci'][0]:.0f}, {100 * block['ci'][1]:.0f}]"  # noqa: E731
+    print(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):")
+    print(f"  pickup {pct(result['pickup'])}  place {pct(result['place'])}  align {pct(result['align'])}  "
+          f"(random policy: pickup {pct(random_result['pickup'])})")
+    print(f"  fixed placement: pickup {pct(fixed['pickup'])}  place {pct(fixed['place'])}  align {pct(fixed['align'])}")
+    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
+          f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
+          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
+    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

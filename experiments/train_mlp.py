@@ -1,0 +1,132 @@
+"""Train the Stage I MLP policy by regression on filtered demonstrations, then evaluate it.
+
+    python experiments/train_mlp.py                                  # CPU smoke run, a few minutes
+    python experiments/train_mlp.py --scene desk --demos data/desk100 --seeds 4 --out runs/mlp
+    python experiments/train_mlp.py ... --resume                     # continue a killed run
+
+Without --demos it collects --n-demos scripted-expert demonstrations, driven in
+--demo-action-space: ee_delta (default) gives the smooth joint motion the MLP regresses best
+(desk, 100 demos: 62% perturbed pickups from joint_delta demos, see the agents' notes);
+joint_delta gives exactly train_dqn.py's dataset. The demonstrated joint motion is smoothed
+(25-sample moving average, twice, within suction phases), split by episode into training and
+validation, and regressed by a 3-layer ReLU MLP (seeds vmapped); the policy executes its joint
+motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png and orbax checkpoints in
+<out>/checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Literal
+
+import tyro
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax
+import numpy as np
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.agents.mlp_bc import BCConfig, bc_policy, make_bc, overfit_signal, seed_keys
+from mjxbench.agents.networks import demo_steps, load_demos
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.provenance import provenance, write_result_json
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    scene: str = "desk"
+    demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
+    n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
+    demo_seed: int = 0
+    demo_action_space: Literal["ee_delta", "joint_delta"] = "ee_delta"  # how collected demos are driven
+    seeds: int = 1
+    out: pathlib.Path = pathlib.Path("runs/mlp")
+    resume: bool = False
+    perturbation: str = "paper"
+    episode_steps: int = 150
+    eval_rollouts: int = 16  # per seed, perturbed placements (the paper's protocol: 50)
+    fixed_rollouts: int = 1  # at the fixed placement; the MLP policy there is deterministic
+    eval_seed: int = 1000
+    checkpoint_every: int = 5
+    bc: BCConfig = BCConfig()
+
+
+def main(args: Args) -> dict:
+    t_start = time.perf_counter()
+    demo_env = make(args.scene, action_space=args.demo_action_space, perturbation=args.perturbation,
+                    episode_steps=args.episode_steps)
+    n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
+    episodes, demo_info = load_demos(demo_env, args.demos, n_demos, args.demo_seed)
+    steps = demo_steps(episodes, args.bc.smoothing)
+    train, val = steps.split(args.bc.val_fraction, args.demo_seed)
+    print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.dq)} training / "
+          f"{len(val.dq)} validation steps")
+    problem = make_bc(train, val, args.bc)
+    state = jax.jit(jax.vmap(problem.fitter.init))(seed_keys(range(args.seeds)))
+    fit_chunk = jax.jit(jax.vmap(problem.fitter.chunk, in_axes=(0, None, None)))
+    chunk = lambda s: fit_chunk(s, problem.train, problem.val)  # noqa: E731
+    meta = {
+        "trainer": "train_mlp",
+        "scene": args.scene,
+        "config": {k: v for k, v in dataclasses.asdict(args).items()
+                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every")},
+        "demos": demo_info,
+        "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
+    }
+
+    def postfix(stage, row):
+        return {"loss": f"{np.mean(row['train_loss']):.3g}", "val": f"{np.mean(row['val_loss']):.3g}"}
+
+    t_train = time.perf_counter()
+    try:
+        state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
+                                            meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
+                                            desc=f"mlp {args.scene}")
+    except KeyboardInterrupt:
+        sys.exit(130)
+    train_seconds = time.perf_counter() - t_train
+    curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
+    overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
+    ckpt.plot_history(history, args.out / "curves.png",
+                      {"loss": ["train_loss", "val_loss"], "joint-angle error (rad/step)": ["train_joint_angle_error", "val_joint_angle_error"],
+                       "suction accuracy": ["train_suction_accuracy", "val_suction_accuracy"]},
+                      title=f"MLP on {args.scene} ({args.seeds} seed(s))")
+
+    per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
+    env = make(args.scene, action_space="ee_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
+    policy = bc_policy(env, problem.model)
+    result = ckpt.evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
+    fixed_env = make(args.scene, action_space="ee_delta", perturbation="none", episode_steps=args.episode_steps)
+    fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    result.update(
+        policy="MLP",
+        n_demos=demo_info["count"],
+        pickup_fixed=fixed["pickup"],
+        fixed=fixed,
+        joint_angle_error=float(curve("val_joint_angle_error")[-1].mean()),
+        overfit=overfit["overfit"],
+        overfit_detail=overfit,
+        demos=demo_info,
+        history=history,
+        train_seconds=train_seconds,
+        wall_seconds=time.perf_counter() - t_start,
+        **provenance(args),
+    )
+    path = write_result_json(args.out / "result.json", result)
+    pct = lambda block: f"{100 * block['rate']:.0f}% [{100 * block['ci'][0]:.0f}, {100 * block['ci'][1]:.0f}]"  # noqa: E731
+    print(f"MLP on {args.scene} ({args.seeds} seed(s) x {args.eval_rollouts} rollouts):")
+    print(f"  pickup {pct(result['pickup'])}  place {pct(result['place'])}  align {pct(result['align'])}")
+    print(f"  fixed placement: pickup {pct(fixed['pickup'])}  place {pct(fixed['place'])}  align {pct(fixed['align'])}")
+    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
+          f"{'yes' if overfit['overfit'] else 'no'} (loss train {overfit['final_train_loss']:.3g}, "
+          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
+    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,481 @@
+"""DQN imitation (paper Stage I/III): TD learning on the shaped reward, seeded by demonstrations.
+
+Reward R = -alpha * D, D the env's distance to the current target (cup to grasp point plus
+panel to target before the panel is held, panel to target after). Loss per sampled transition:
+
+    TD:      (R + gamma * Q_target(o', argmax_u' Q(o', u')) - Q(o, u))^2     (double-Q switch)
+    margin:  max_u [Q(o, u) + m * (u != u_demo)] - Q(o, u_demo)              (demonstrations only)
+
+The margin term (DQfD, Hester et al. 2018) is the "imitation" part: a Q-function fitted by TD
+on expert data alone never sees the other actions and ranks them arbitrarily. alpha sets how
+strongly the distance shaping competes with that margin, so it is tuned on the demonstrations
+as the paper describes: each alpha in `DQNConfig.alphas` is trained in parallel (vmapped with
+the seeds) and the one whose greedy actions agree best with held-out demonstrations is kept.
+
+Training is two phases of jitted chunks over one state pytree (params, target params, optimizer,
+flashbax replay buffer, vectorised MJX env states, RNG, counters):
+- offline: minibatches of demonstration transitions (joint_delta labels, rewards from the
+  recorded observations);
+- online: epsilon-greedy acting in `num_envs` auto-resetting envs, transitions into the replay
+  buffer, updates on batches mixing replay and demonstrations; optional observation noise (what
+  the agent sees and stores) and actuation noise (a random action executed in place of the
+  chosen one, which the agent does not see), the robustness injection of the paper.
+`make_train` composes them as one `lax.scan` program with the runs (seeds x alphas) vmapped,
+PureJaxRL style; the CLI runs the same chunks one by one to checkpoint between them.
+
+Several Q-networks can share one trainer (`Encoder.heads`): each transition names the head
+that acts on it, each head has its own parameters, loss and optimizer state, and a transition
+whose next state belongs to another head bootstraps from that head (the hierarchical agent's
+pickup -> installation hand-over). The plain DQN has one head.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import flashbax as fbx
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import optax
+
+from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_features
+from mjxbench.envs import controllers as ctl
+from mjxbench.envs.rotations import quat_to_mat
+from mjxbench.policies import Policy, stateless
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig:
+    enabled: bool = False
+    obs_std: float = 0.05  # Gaussian observation noise, in units of each feature's demo std
+    action_prob: float = 0.05  # probability the env executes a random action instead
+
+    def __post_init__(self):
+        if self.obs_std < 0 or not 0 <= self.action_prob <= 1:
+            raise ValueError(f"noise obs_std={self.obs_std} must be >= 0 and action_prob={self.action_prob} in [0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    hidden: tuple[int, ...] = (256, 256)  # two hidden layers + output: the paper's 3 layers
+    dueling: bool = False
+    double_q: bool = True
+    lr: float = 5e-4  # the paper's
+    gamma: float = 0.97
+    alphas: tuple[float, ...] = (1.0, 10.0)  # reward scales tuned on held-out demonstrations
+    margin: float = 0.8
+    margin_weight: float = 1.0
+    batch_size: int = 128
+    target_period: int = 250  # gradient updates between hard target-network copies
+    max_grad_norm: float = 10.0
+    chunk: int = 100  # offline updates / online iterations per jitted chunk
+    offline_updates: int = 2000
+    online_iterations: int = 0  # each: one step of every env, then `updates_per_iteration` updates
+    num_envs: int = 8
+    updates_per_iteration: int = 1
+    # Online defaults from a desk-scene comparison (8 demos, 300 iterations, 16 evaluation rollouts):
+    # half the batch from demonstrations with epsilon 0.1 -> 0.01 kept 88% pickups, a quarter
+    # with epsilon 0.3 -> 0.02 fell from 88% to 0% as exploration data swamped the margin loss.
+    demo_fraction: float = 0.5  # share of each online batch drawn from the demonstrations
+    buffer_size: int = 20_000
+    eps_start: float = 0.1
+    eps_end: float = 0.01
+    eps_decay: int = 200  # online iterations of linear epsilon decay
+    val_fraction: float = 0.2
+    noise: NoiseConfig = NoiseConfig()
+
+    def __post_init__(self):
+        if not self.alphas or any(not a > 0 for a in self.alphas):
+            raise ValueError(f"alphas={self.alphas} must be a non-empty tuple of values > 0 (R = -alpha * D)")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"gamma={self.gamma} must be in (0, 1)")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
+        for name in ("batch_size", "target_period", "chunk", "num_envs", "updates_per_iteration", "buffer_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("offline_updates", "online_iterations"):
+            value = getattr(self, name)
+            if value < 0 or value % self.chunk:
+                raise ValueError(f"{name}={value} must be >= 0 and a multiple of chunk={self.chunk}")
+        if not 0 < self.demo_fraction <= 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
+            raise ValueError(
+                f"need 0 < demo_fraction <= 1 (got {self.demo_fraction}) and 0 <= eps_end <= eps_start <= 1 "
+                f"(got {self.eps_end}, {self.eps_start})"
+            )
+        if self.online_iterations and self.online_rows < 1:
+            raise ValueError(f"demo_fraction={self.demo_fraction} leaves no room for replay samples in a batch of {self.batch_size}")
+
+    @property
+    def demo_rows(self) -> int:
+        return max(1, int(round(self.batch_size * self.demo_fraction)))
+
+    @property
+    def online_rows(self) -> int:
+        return self.batch_size - self.demo_rows
+
+
+# -- rewards from recorded demonstrations ---------------------------------------------------------
+def target_pose(env) -> np.ndarray:
+    """(7,) world pose of the fixture's piece site at the nominal (unperturbed) target placement."""
+    p = env.perturbation
+    if any(p.target_xy) or p.target_yaw:
+        raise ValueError(
+            f"scene {env.task.name!r} perturbs the target (target_xy={p.target_xy}, target_yaw={p.target_yaw}); "
+            "stored demonstrations do not record the target pose, so their rewards cannot be recomputed. "
+            "Use a perturbation with a fixed target (e.g. 'paper' or 'none')."
+        )
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_forward(m, d)
+    site = m.site(f"{env.task.target.name}_piece_site").id
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, d.site_xmat[site])
+    return np.concatenate([d.site_xpos[site], quat]).astype(np.float32)
+
+
+def demo_distance(env, steps: DemoSteps) -> np.ndarray:
+    """(N,) the env's D after each demonstrated step, recomputed from the recorded observations.
+
+    The store does not record whether the panel was held, so attachment is replayed with the
+    env's rule: held after step t iff the suction is commanded after it and the panel was held
+    before it or the cup touched the panel's top face (inside its outline, within
+    touch_distance above it) before it. `test_agents` checks the result against the env's D.
+    """
+    half = np.asarray(env.task.piece.size, np.float32)
+    touch = env.task.tolerances.touch_distance
+
+    def frame(obs):
+        obj = obs[:, -7:]
+        return obj[:, :3], np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(obj[:, 3:])))
+
+    pos, rot = frame(steps.obs)
+    local = np.einsum("nji,nj->ni", rot, steps.ee[:, :3] - pos)  # cup in the panel frame
+    gap = local[:, 2] - half[2]
+    touching = (np.abs(local[:, 0]) <= half[0]) & (np.abs(local[:, 1]) <= half[1]) & (gap > -half[2]) & (gap < touch)
+    held = np.zeros(len(gap), bool)
+    for i in range(len(gap)):
+        before = held[i - 1] if i > 0 and steps.episode[i - 1] == steps.episode[i] else False
+        held[i] = steps.suction[i] > 0.5 and (before or touching[i])
+    next_pos, next_rot = frame(steps.next_obs)
+    top = next_pos + next_rot[:, :, 2] * half[2]
+    reach = np.linalg.norm(steps.next_ee[:, :3] - top, axis=1)
+    to_target = np.linalg.norm(next_pos - target_pose(env)[:3], axis=1)
+    return np.where(held, to_target, reach + to_target).astype(np.float32)
+
+
+# -- inputs: what each Q-network sees -------------------------------------------------------------
+class Encoder(NamedTuple):
+    """How observations become Q-network inputs: encode(consts, features) -> (head, inputs (heads, size))."""
+
+    heads: int
+    size: int
+    encode: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+def flat_encoder(n_features: int) -> Encoder:
+    """The plain DQN's: one head, standardised observation features (consts: a Normalizer)."""
+    return Encoder(1, n_features, lambda norm, feat: (jnp.zeros((), jnp.int32), norm(feat)[None]))
+
+
+class QParams(NamedTuple):
+    """A deployed Q-agent: stacked head weights, encoder constants, exploration rate."""
+
+    net: Any
+    consts: Any
+    epsilon: jax.Array  # 0: greedy; 1: the uniform random policy (same compiled program)
+
+
+def q_values(net: QNetwork, params, inputs):
+    """(heads, A) Q-values of every head from inputs (heads, size); params are stacked per head."""
+    return jax.vmap(net.apply)(params, inputs)
+
+
+def q_policy(env, net: QNetwork, encoder: Encoder) -> Policy:
+    """Epsilon-greedy Policy over joint_delta actions (params: QParams)."""
+    if env.action_space != ctl.JOINT_DELTA:
+        raise ValueError(f"Q-agents act in the discrete joint_delta space; build the env with "
+                         f"make(scene, action_space='joint_delta') (got {env.action_space!r})")
+
+    def act(params: QParams, obs, key):
+        head, inputs = encoder.encode(params.consts, obs_features(obs))
+        greedy = jnp.argmax(q_values(net, params.net, inputs)[head]).astype(jnp.int32)
+        k_explore, k_action = jax.random.split(key)
+        random = jax.random.randint(k_action, (), 0, net.num_actions, jnp.int32)
+        return jnp.where(jax.random.uniform(k_explore) < params.epsilon, random, greedy)
+
+    return stateless(act)
+
+
+# -- the trainer ----------------------------------------------------------------------------------
+class DQNState(NamedTuple):
+    params: Any  # stacked over heads
+    target_params: Any
+    opt_state: Any
+    buffer: Any  # flashbax buffer state (None without an online phase)
+    env: Any  # batched env State (None without an online phase)
+    key: jax.Array
+    alpha: jax.Array
+    updates: jax.Array
+    iterations: jax.Array  # online iterations done
+
+
+class Trainer(NamedTuple):
+    """init(key, alpha) -> DQNState; offline/online(state, demo, val) -> (state, metrics); all pure."""
+
+    init: Callable
+    offline: Callable
+    online: Callable
+    offline_chunks: int
+    online_chunks: int
+    demo: dict  # device arrays of the training demonstrations
+    val: dict  # and of the held-out ones
+    net: QNetwork
+    encoder: Encoder
+    consts: Any
+
+    def params(self, state: DQNState, epsilon: float = 0.0) -> QParams:
+        return QParams(state.params, self.consts, jnp.asarray(epsilon, jnp.float32))
+
+
+def transitions(env, encoder: Encoder, consts, steps: DemoSteps, heads: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Device arrays of demonstration transitions; `heads` (default: the encoder's choice) route them."""
+    encode = jax.jit(jax.vmap(lambda f: encoder.encode(consts, f)))
+    head, inputs = encode(jnp.asarray(steps.obs))
+    next_head, next_inputs = encode(jnp.asarray(steps.next_obs))
+    if heads is not None:
+        head, next_head = jnp.asarray(heads[0], jnp.int32), jnp.asarray(heads[1], jnp.int32)
+    return {
+        "inputs": inputs,
+        "next_inputs": next_inputs,
+        "action": jnp.asarray(steps.action, jnp.int32),
+        "distance": jnp.asarray(demo_distance(env, steps)),
+        "head": head,
+        "next_head": next_head,
+        "demo": jnp.ones(len(steps.action), bool),
+        "dq": jnp.asarray(steps.dq),
+    }
+
+
+def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encoder: Encoder | None = None,
+                 consts=None, heads: Callable[[DemoSteps], tuple[np.ndarray, np.ndarray]] | None = None) -> Trainer:
+    """A DQN (default: one head over standardised features) on `env` (joint_delta) and demonstrations."""
+    if env.action_space != ctl.JOINT_DELTA:
+        raise ValueError(f"DQN acts in joint_delta; build the env with action_space='joint_delta' (got {env.action_space!r})")
+    if encoder is None:
+        consts = Normalizer.fit(train.obs)
+        encoder = flat_encoder(train.obs.shape[1])
+    obs_std = getattr(consts, "obs_norm", consts).std  # encoder constants carry the observation normaliser
+    net = QNetwork(env.num_actions, config.hidden, config.dueling)
+    H, A = encoder.heads, env.num_actions
+    table = jnp.asarray(ctl.joint_delta_table(env.n_joints, env.controller.joint_step))
+    demo = transitions(env, encoder, consts, train, None if heads is None else heads(train))
+    val_data = transitions(env, encoder, consts, val, None if heads is None else heads(val))
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+    online = config.online_iterations > 0
+    item = {k: v[0] for k, v in demo.items() if k != "dq"}
+    buffer = fbx.make_item_buffer(config.buffer_size, max(config.online_rows, 1), max(config.online_rows, 1),
+                                  add_batches=True)
+    noise = config.noise
+
+    def init(key, alpha) -> DQNState:
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        params = jax.vmap(net.init)(jax.random.split(k_net, H), jnp.zeros((H, 1, encoder.size)))
+        env_state = None
+        if online:
+            # Placeholder states flagged done: the first online iteration resets them, so init
+            # compiles no physics (eval_shape only traces env.reset).
+            shapes = jax.eval_shape(jax.vmap(env.reset), jax.random.split(k_env, config.num_envs))
+            env_state = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            env_state = env_state.replace(done=jnp.ones_like(env_state.done))
+        return DQNState(
+            params=params,
+            target_params=params,
+            opt_state=jax.vmap(tx.init)(params),
+            buffer=buffer.init(item) if online else None,
+            env=env_state,
+            key=k_run,
+            alpha=jnp.asarray(alpha, jnp.float32),
+            updates=jnp.zeros((), jnp.int32),
+            iterations=jnp.zeros((), jnp.int32),
+        )
+
+    def sample_loss(params, target_params, alpha, b):
+        """Per-transition TD and margin losses, and Q(o, u)."""
+        q_all = q_values(net, params, b["inputs"])[b["head"]]
+        q = q_all[b["action"]]
+        next_target = q_values(net, target_params, b["next_inputs"])[b["next_head"]]
+        if config.double_q:
+            next_online = q_values(net, params, b["next_inputs"])[b["next_head"]]
+            bootstrap = next_target[jnp.argmax(next_online)]
+        else:
+            bootstrap = jnp.max(next_target)
+        target = jax.lax.stop_gradient(-alpha * b["distance"] + config.gamma * bootstrap)
+        td = (target - q) ** 2
+        margins = config.margin * (jnp.arange(A) != b["action"])
+        margin = jnp.where(b["demo"], jnp.max(q_all + margins) - q, 0.0)
+        return td, margin, q
+
+    def loss_fn(params, target_params, alpha, batch, weight):
+        td, margin, q = jax.vmap(lambda b: sample_loss(params, target_params, alpha, b))(batch)
+        per_head = []
+        for h in range(H):  # each head its own loss, normalised by its own share of the batch
+            w = weight * (batch["head"] == h)
+            n_h, n_demo = jnp.maximum(w.sum(), 1.0), jnp.maximum((w * batch["demo"]).sum(), 1.0)
+            per_head.append(((w * td).sum() / n_h, (w * margin).sum() / n_demo))
+        td_h, margin_h = (jnp.stack(x) for x in zip(*per_head, strict=True))
+        loss = jnp.sum(td_h + config.margin_weight * margin_h)
+        return loss, {"td": td_h.mean(), "margin": margin_h.mean(), "q": jnp.mean(q)}
+
+    def update(state: DQNState, batch, weight) -> tuple[DQNState, dict]:
+        grads, aux = jax.grad(loss_fn, has_aux=True)(state.params, state.target_params, state.alpha, batch, weight)
+        updates, opt_state = jax.vmap(tx.update)(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        n = state.updates + 1
+        target = jax.tree_util.tree_map(lambda t, p: jnp.where(n % config.target_period == 0, p, t),
+                                        state.target_params, params)
+        return state._replace(params=params, target_params=target, opt_state=opt_state, updates=n), aux
+
+    def demo_batch(key, data, rows):
+        idx = jax.random.randint(key, (rows,), 0, data["action"].shape[0])
+        return {k: v[idx] for k, v in data.items() if k != "dq"}
+
+    def evaluate(state: DQNState, data, prefix, limit=4096):
+        rows = data["action"].shape[0]
+        data = {k: v[np.linspace(0, rows - 1, min(rows, limit)).astype(int)] for k, v in data.items()}
+        # The recorded TD loss is the Bellman residual of the current network (it bootstraps from
+        # itself): against the target network it would jump at every copy, and train and
+        # validation curves could not be compared across a copy.
+        td, margin, _ = jax.vmap(lambda b: sample_loss(state.params, state.params, state.alpha, b))(
+            {k: v for k, v in data.items() if k != "dq"})
+        q = jax.vmap(lambda x, h: q_values(net, state.params, x)[h])(data["inputs"], data["head"])
+        greedy = jnp.argmax(q, axis=-1)
+        return {
+            f"{prefix}_td": td.mean(),
+            f"{prefix}_margin": margin.mean(),
+            f"{prefix}_accuracy": jnp.mean(greedy == data["action"]),
+            f"{prefix}_joint_angle_error": jnp.mean(jnp.abs(table[greedy] - data["dq"])),
+        }
+
+    def chunk_metrics(state, aux, demo, val):
+        return {**jax.tree_util.tree_map(jnp.mean, aux), **evaluate(state, demo, "train"), **evaluate(state, val, "val")}
+
+    def offline_chunk(state: DQNState, demo, val):
+        def body(state, _):
+            key, k_batch = jax.random.split(state.key)
+            state = state._replace(key=key)
+            return update(state, demo_batch(k_batch, demo, config.batch_size), jnp.ones(config.batch_size))
+
+        state, aux = jax.lax.scan(body, state, None, length=config.chunk)
+        return state, chunk_metrics(state, aux, demo, val)
+
+    def epsilon(iterations):
+        frac = jnp.clip(1.0 - iterations / max(config.eps_decay, 1), 0.0, 1.0)
+        return config.eps_end + (config.eps_start - config.eps_end) * frac
+
+    def online_iteration(state: DQNState, demo):
+        key, k_obs, k_eps, k_rand, k_act, k_exec, k_reset, k_demo, k_replay = jax.random.split(state.key, 9)
+        n_env = config.num_envs
+        # Auto-reset at the start of an iteration: envs whose episode ended last time start anew.
+        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, n_env))
+        ended = state.env.done > 0
+        current = jax.tree_util.tree_map(
+            lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)
+        feats = jax.vmap(obs_features)(current.obs)
+        if noise.enabled:
+            feats = feats + noise.obs_std * obs_std * jax.random.normal(k_obs, feats.shape)
+        head, inputs = jax.vmap(lambda f: encoder.encode(consts, f))(feats)
+        q = jax.vmap(lambda x, h: q_values(net, state.params, x)[h])(inputs, head)
+        random = jax.random.randint(k_rand, (n_env,), 0, A, jnp.int32)
+        eps = epsilon(state.iterations)
+        action = jnp.where(jax.random.uniform(k_eps, (n_env,)) < eps, random, jnp.argmax(q, -1).astype(jnp.int32))
+        executed = action
+        if noise.enabled:
+            slip = jax.random.uniform(k_act, (n_env,)) < noise.action_prob
+            executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
+        nxt = jax.vmap(env.step)(current, executed)
+        next_feats = jax.vmap(obs_features)(nxt.obs)
+        next_head, next_inputs = jax.vmap(lambda f: encoder.encode(consts, f))(next_feats)
+        items = {"inputs": inputs, "next_inputs": next_inputs, "action": action, "distance": nxt.metrics["distance"],
+                 "head": head, "next_head": next_head, "demo": jnp.zeros(n_env, bool)}
+        buf = buffer.add(state.buffer, items)
+        done = nxt.done > 0
+        state = state._replace(key=key, buffer=buf, env=nxt, iterations=state.iterations + 1)
+
+        def one_update(state, keys):
+            k_d, k_r = keys
+            replay = buffer.sample(state.buffer, k_r).experience
+            batch = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), demo_batch(k_d, demo, config.demo_rows), replay)
+            weight = jnp.concatenate([jnp.ones(config.demo_rows), jnp.full(config.online_rows, 1.0) * buffer.can_sample(state.buffer)])
+            return update(state, batch, weight)
+
+        keys = (jax.random.split(k_demo, config.updates_per_iteration), jax.random.split(k_replay, config.updates_per_iteration))
+        state, aux = jax.lax.scan(one_update, state, keys)
+        stats = {
+            "episodes": done.sum(),
+            "pickups": (done * nxt.metrics["pickup"]).sum(),
+            "places": (done * nxt.metrics["place"]).sum(),
+            "distance": nxt.metrics["distance"].mean(),
+            "epsilon": eps,
+        }
+        return state, (jax.tree_util.tree_map(jnp.mean, aux), stats)
+
+    def online_chunk(state: DQNState, demo, val):
+        state, (aux, stats) = jax.lax.scan(lambda s, _: online_iteration(s, demo), state, None, length=config.chunk)
+        episodes = stats["episodes"].sum()
+        metrics = chunk_metrics(state, aux, demo, val)
+        metrics.update(
+            episodes=episodes,
+            # rates of the episodes that ended in this chunk (NaN when none ended)
+            online_pickup=stats["pickups"].sum() / episodes,
+            online_place=stats["places"].sum() / episodes,
+            online_distance=stats["distance"].mean(),
+            epsilon=stats["epsilon"][-1],
+        )
+        return state, metrics
+
+    return Trainer(init, offline_chunk, online_chunk, config.offline_updates // config.chunk,
+                   config.online_iterations // config.chunk, demo, val_data, net, encoder, consts)
+
+
+def run_keys(config: DQNConfig, seeds) -> tuple[jax.Array, jax.Array]:
+    """(keys, alphas) of every run: the seeds x alphas grid, alpha-major."""
+    seeds = [int(s) for s in seeds]
+    alphas = np.repeat(np.asarray(config.alphas, np.float32), len(seeds))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds * len(config.alphas), jnp.uint32))
+    return keys, jnp.asarray(alphas)
+
+
+def make_train(trainer: Trainer) -> Callable:
+    """train(keys, alphas) -> (final states, (offline metrics, online metrics)): one jittable program."""
+
+    def train(keys, alphas):
+        state = jax.vmap(trainer.init)(keys, alphas)
+        offline = jax.vmap(trainer.offline, in_axes=(0, None, None))
+        online = jax.vmap(trainer.online, in_axes=(0, None, None))
+        curves = []
+        for phase, chunks in ((offline, trainer.offline_chunks), (online, trainer.online_chunks)):
+            metrics = None
+            if chunks:  # a phase of 0 chunks is not traced: without an online phase there is no env state
+                state, metrics = jax.lax.scan(lambda s, _, f=phase: f(s, trainer.demo, trainer.val), state, None, length=chunks)
+            curves.append(metrics)
+        return state, tuple(curves)
+
+    return train
+
+
+def select_alpha(config: DQNConfig, final_val_accuracy, n_seeds: int) -> dict:
+    """The alpha whose runs' greedy actions agree best (mean over seeds) with held-out demonstrations."""
+    acc = np.asarray(final_val_accuracy, float).reshape(len(config.alphas), n_seeds)
+    best = int(np.argmax(acc.mean(1)))
+    return {
+        "alpha": float(config.alphas[best]),
+        "index": best,
+        "runs": list(range(best * n_seeds, (best + 1) * n_seeds)),
+        "val_accuracy": {str(a): acc[i].tolist() for i, a in enumerate(config.alphas)},
+    }

@@ -1,0 +1,243 @@
+"""Stage I MLP policy: behaviour cloning of the demonstrated joint motion, by regression.
+
+The network (3 Dense layers, ReLU) maps o_t = [f_t, q_t, s_t] to the joint-space action
+u_t = (dq_t, suction_t): dq_t is the joint motion of the step in the demonstration after the
+paper's filter (25-sample moving average applied twice to the joint trajectory), suction_t the
+cup command after the step. dq is regressed (MSE on the standardised motion), suction is a
+logistic output (BCE). Demonstrations are split by episode into training and validation sets;
+both losses are recorded through training, and the overfit signal is validation loss ending
+above the training loss and above its own minimum.
+
+Executing a joint-space action: the env has no continuous joint action space, so the policy
+turns dq into the equivalent Cartesian motion of the cup by forward kinematics,
+pose(q + dq) relative to pose(q), and sends it as an ee_delta action, whose damped
+least-squares IK realises that motion (for the 7-joint Panda, up to the null-space component,
+which does not move the cup). Policies therefore run on `make(scene, action_space="ee_delta")`.
+
+The supervised fitter (`make_fit`) is shared with the hierarchical agent's subgoal network.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mjxbench.agents.networks import MLP, DemoSteps, Normalizer, obs_features
+from mjxbench.demos.filters import SmoothingConfig
+from mjxbench.envs import controllers as ctl
+from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
+from mjxbench.policies import Policy, stateless
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    lr: float = 1e-3
+    batch_size: int = 256
+    steps: int = 3000  # gradient steps
+    eval_every: int = 100  # steps per chunk; train/validation losses are recorded after each
+    weight_decay: float = 0.0  # AdamW decoupled decay; 0 is plain Adam (the paper's MLP overfits)
+
+    def __post_init__(self):
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
+        for name in ("batch_size", "steps", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.steps % self.eval_every:
+            raise ValueError(f"steps={self.steps} must be a multiple of eval_every={self.eval_every}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay={self.weight_decay} must be >= 0")
+
+    @property
+    def chunks(self) -> int:
+        return self.steps // self.eval_every
+
+
+class FitState(NamedTuple):
+    params: Any
+    opt_state: Any
+    key: jax.Array
+    step: jax.Array
+
+
+class Fitter(NamedTuple):
+    """init(key) -> FitState; chunk(state, train, val) -> (state, metrics). Pure; vmap over seeds."""
+
+    init: Callable
+    chunk: Callable
+    chunks: int  # chunks in a full run
+
+
+def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
+    """Minibatch Adam(W) on `loss(params, batch) -> (scalar, aux dict)`; batches are dicts of arrays.
+
+    Each chunk takes `eval_every` steps on minibatches drawn with replacement from `train`, then
+    evaluates `loss` on all of `train` and `val`: metrics {"train_loss", "val_loss",
+    "train_<aux>", "val_<aux>"}.
+    """
+    tx = optax.adamw(config.lr, weight_decay=config.weight_decay) if config.weight_decay else optax.adam(config.lr)
+
+    def init(key):
+        k_init, k_run = jax.random.split(key)
+        params = model.init(k_init, jnp.asarray(example_x)[None])
+        return FitState(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
+
+    def sgd_step(state: FitState, train):
+        key, k_batch = jax.random.split(state.key)
+        n = jax.tree_util.tree_leaves(train)[0].shape[0]
+        idx = jax.random.randint(k_batch, (config.batch_size,), 0, n)
+        batch = jax.tree_util.tree_map(lambda a: a[idx], train)
+        grads = jax.grad(lambda p: loss(p, batch)[0])(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        return FitState(optax.apply_updates(state.params, updates), opt_state, key, state.step + 1)
+
+    def chunk(state: FitState, train, val):
+        state = jax.lax.fori_loop(0, config.eval_every, lambda _, s: sgd_step(s, train), state)
+        metrics = {}
+        for name, data in (("train", train), ("val", val)):
+            value, aux = loss(state.params, data)
+            metrics[f"{name}_loss"] = value
+            metrics.update({f"{name}_{k}": v for k, v in aux.items()})
+        return state, metrics
+
+    return Fitter(init, chunk, config.chunks)
+
+
+def overfit_signal(train_loss, val_loss, tolerance: float = 0.05) -> dict:
+    """Overfitting as the paper reads it: validation loss rising above the training loss.
+
+    True when the final validation loss exceeds both the final training loss and the lowest
+    validation loss seen by more than `tolerance` (relative). Curves are per-chunk sequences.
+    """
+    train_loss, val_loss = np.asarray(train_loss, float), np.asarray(val_loss, float)
+    if train_loss.shape != val_loss.shape or train_loss.ndim != 1 or len(val_loss) < 2:
+        raise ValueError(f"need two equal-length 1-D loss curves of >= 2 points, got {train_loss.shape} and {val_loss.shape}")
+    best = int(np.argmin(val_loss))
+    final_val, final_train, best_val = val_loss[-1], train_loss[-1], val_loss[best]
+    above_train = final_val > (1 + tolerance) * final_train
+    rising = final_val > (1 + tolerance) * best_val
+    return {
+        "overfit": bool(above_train and rising),
+        "val_above_train": bool(above_train),
+        "val_rising": bool(rising),
+        "best_val_chunk": best,
+        "final_train_loss": float(final_train),
+        "final_val_loss": float(final_val),
+        "best_val_loss": float(best_val),
+    }
+
+
+# -- the MLP policy ------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class BCConfig:
+    hidden: tuple[int, ...] = (256, 256)  # two hidden layers + output: the paper's 3 layers
+    fit: FitConfig = FitConfig()
+    suction_weight: float = 1.0  # weight of the suction BCE against the joint-motion MSE
+    val_fraction: float = 0.2  # demonstrations held out (whole episodes)
+    smoothing: SmoothingConfig = SmoothingConfig()
+    overfit_tolerance: float = 0.05
+
+    def __post_init__(self):
+        if self.suction_weight < 0:
+            raise ValueError(f"suction_weight={self.suction_weight} must be >= 0")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"val_fraction={self.val_fraction} must be in (0, 1)")
+
+
+class BCParams(NamedTuple):
+    """Everything the deployed policy needs: network weights and the fixed normalisers."""
+
+    net: Any
+    obs_norm: Normalizer
+    dq_norm: Normalizer
+
+
+class BCProblem(NamedTuple):
+    """A configured BC problem: model, fitter, and its device-side train/validation data."""
+
+    model: MLP
+    fitter: Fitter
+    train: dict
+    val: dict
+    obs_norm: Normalizer
+    dq_norm: Normalizer
+    n_joints: int
+
+    def params(self, fit_state: FitState) -> BCParams:
+        return BCParams(fit_state.params, self.obs_norm, self.dq_norm)
+
+
+def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> BCProblem:
+    n = train.dq.shape[1]
+    obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(train.dq)
+    model = MLP(config.hidden, n + 1)
+
+    def data(steps: DemoSteps) -> dict:
+        return {
+            "x": jnp.asarray(obs_norm(steps.obs)),
+            "dq": jnp.asarray(steps.dq),
+            "suction": jnp.asarray(steps.suction),
+        }
+
+    def loss(params, batch):
+        out = model.apply(params, batch["x"])
+        mse = jnp.mean((out[:, :n] - dq_norm(batch["dq"])) ** 2)
+        bce = optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"]).mean()
+        aux = {
+            "joint_angle_error": jnp.mean(jnp.abs(dq_norm.inverse(out[:, :n]) - batch["dq"])),
+            "suction_accuracy": jnp.mean((out[:, n] > 0) == (batch["suction"] > 0.5)),
+        }
+        return mse + config.suction_weight * bce, aux
+
+    fitter = make_fit(model, loss, obs_norm(train.obs[0]), config.fit)
+    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
+
+
+def joint_motion_action(env, q, dq, suction_on) -> jax.Array:
+    """The ee_delta action moving the cup as the joint motion dq would from configuration q."""
+    c = env.controller
+    pos0, quat0 = env.site_pose_at(q)
+    pos1, quat1 = env.site_pose_at(q + dq)
+    drot = quat_to_axis_angle(quat_mul(quat1, quat_conj(quat0)))
+    action = jnp.concatenate([(pos1 - pos0) / c.max_translation, drot / c.max_rotation, jnp.where(suction_on, 1.0, -1.0)[None]])
+    return jnp.clip(action, -1.0, 1.0)
+
+
+def bc_policy(env, model: MLP) -> Policy:
+    """Deterministic Policy of a trained BC MLP (params: BCParams) acting through ee_delta."""
+    if env.action_space != ctl.EE_DELTA:
+        raise ValueError(
+            f"the MLP policy outputs joint motion executed as Cartesian ee_delta actions; build the env "
+            f"with make(scene, action_space='ee_delta') (got action_space={env.action_space!r})"
+        )
+    n = env.n_joints
+
+    def act(params: BCParams, obs, key):
+        out = model.apply(params.net, params.obs_norm(obs_features(obs)))
+        return joint_motion_action(env, obs["joints"][:n], params.dq_norm.inverse(out[:n]), out[n] > 0)
+
+    return stateless(act)
+
+
+def seed_keys(seeds) -> jax.Array:
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
+
+
+def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, dict]:
+    """Train one model per seed (vmapped) as one jitted scan over all chunks, no checkpoints.
+
+    -> (states with a leading seed axis, metrics curves {name: (chunks, seeds)}).
+    """
+
+    def run(keys):
+        state = jax.vmap(fitter.init)(keys)
+        step = jax.vmap(fitter.chunk, in_axes=(0, None, None))
+        return jax.lax.scan(lambda s, _: step(s, train, val), state, None, length=fitter.chunks)
+
+    return jax.jit(run)(seed_keys(seeds))

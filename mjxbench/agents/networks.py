@@ -1,0 +1,278 @@
+"""The RL baselines' inputs and networks: observation vector, demonstration steps, normaliser, MLPs.
+
+Observation (paper, Methodology): o_t = [f_t, q_t, s_t] — wrist force/torque (6), joint state
+(arm q and qdot, 2n, plus the suction command the arm is holding, 1) and object state (panel
+pose, 7). The suction command is part of the tool's joint state: without it the moment after
+"suction on" looks exactly like the moment before, so no Markov policy could both switch the
+cup on and then lift. The same vector is built from a live env observation (`obs_features`)
+and from a stored demonstration (`episode_features`), so policies see at test time exactly what
+they were trained on.
+
+Networks: three fully connected layers with ReLU between them, as in the paper (two hidden
+layers and the output layer); the Q-network can be dueling.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SUCTION_COLUMN = 6  # of action/ee_delta: > 0 means the cup is commanded on after that step
+
+
+def feature_size(n_joints: int) -> int:
+    return 6 + 2 * n_joints + 1 + 7
+
+
+def obs_features(obs: dict) -> jax.Array:
+    """(F,) observation vector of one env observation dict (env.reset/step `.obs`)."""
+    return jnp.concatenate([obs["force"], obs["joints"], obs["suction"][:1], obs["object"]]).astype(jnp.float32)
+
+
+def suction_command(episode) -> np.ndarray:
+    """(T,) suction command in force at each stored observation (off at reset).
+
+    Observation t sees the command of action t-1; both action spaces' labels carry it in
+    action/ee_delta's last column (the collector derives it from the recorded command).
+    """
+    after = episode["action/ee_delta"][:, SUCTION_COLUMN] > 0
+    return np.concatenate([[False], after[:-1]]).astype(np.float32)
+
+
+def episode_features(episode) -> np.ndarray:
+    """(T, F) observation vectors of a stored demonstration (mjxbench.demos.dataset.Episode)."""
+    return np.concatenate(
+        [
+            episode["obs/force"],
+            episode["obs/joints"],
+            suction_command(episode)[:, None],
+            episode["obs/object"],
+        ],
+        axis=1,
+    ).astype(np.float32)
+
+
+class DemoSteps(NamedTuple):
+    """Every step t < T-1 of a list of demonstrations, concatenated (numpy, N rows).
+
+    `dq` is the demonstrated joint motion q_{t+1} - q_t after the paper's filter (see
+    `smoothed_motion`): the regression target of joint-space policies and the reference of the
+    joint-angle error. `phase` is 0 (pickup) until the suction command first switches on and 1
+    (installation) from then on; `grasp` is the cup pose at that moment and `placed` the panel's
+    final pose, per step's episode (the two subgoals of the hierarchical agent).
+    """
+
+    obs: np.ndarray  # (N, F)
+    next_obs: np.ndarray  # (N, F)
+    ee: np.ndarray  # (N, 7) cup pose before the step
+    next_ee: np.ndarray  # (N, 7) and after it
+    q: np.ndarray  # (N, n) measured joint angles
+    dq: np.ndarray  # (N, n) smoothed joint motion of the step
+    suction: np.ndarray  # (N,) suction command after the step (0/1)
+    action: np.ndarray  # (N,) joint_delta label
+    phase: np.ndarray  # (N,)
+    next_phase: np.ndarray  # (N,)
+    grasp: np.ndarray  # (N, 7)
+    placed: np.ndarray  # (N, 7)
+    episode: np.ndarray  # (N,) index of the step's episode in the input list
+
+    @classmethod
+    def synthetic(cls, n_joints: int, rows: int, episodes: int = 2, seed: int = 0) -> DemoSteps:
+        """Random rows of the right shapes, for compiling or timing programs before real demos exist."""
+        rng = np.random.default_rng(seed)
+        f = feature_size(n_joints)
+        pose = np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (rows, 1))
+        normal = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+        return cls(obs=normal(rows, f), next_obs=normal(rows, f), ee=pose, next_ee=pose, q=normal(rows, n_joints),
+                   dq=0.01 * normal(rows, n_joints), suction=np.zeros(rows, np.float32),
+                   action=rng.integers(0, 2 * n_joints + 3, rows).astype(np.int32),
+                   phase=np.zeros(rows, np.int32), next_phase=np.zeros(rows, np.int32), grasp=pose, placed=pose,
+                   episode=(np.arange(rows) % episodes).astype(np.int32))
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode.max()) + 1
+
+    def select(self, mask) -> DemoSteps:
+        return DemoSteps(*(np.asarray(a)[mask] for a in self))
+
+    def split(self, val_fraction: float, seed: int) -> tuple[DemoSteps, DemoSteps]:
+        """(train, validation) by whole episodes, so no validation step has a neighbour in training."""
+        n = self.n_episodes
+        if not 0 < val_fraction < 1:
+            raise ValueError(f"val_fraction={val_fraction} must be in (0, 1)")
+        if n < 2:
+            raise ValueError(f"a train/validation split needs >= 2 demonstrations, got {n}; collect more")
+        n_val = min(n - 1, max(1, int(round(val_fraction * n))))
+        val_eps = np.random.default_rng(seed).permutation(n)[:n_val]
+        is_val = np.isin(self.episode, val_eps)
+        return self.select(~is_val), self.select(is_val)
+
+
+def smoothed_motion(q: np.ndarray, suction_after: np.ndarray, smoothing) -> np.ndarray:
+    """(T-1, n) per-step joint motion of a (T, n) joint trajectory, filtered within suction phases.
+
+    The filter (moving average, `smoothing.window` samples, `smoothing.passes` times) runs over
+    each run of steps with the same suction command separately. Across a switch the motion
+    reverses (down onto the panel, suction on, up with it), and one 25-sample average over the
+    switch would replace the final approach by the mean of approach and lift: a policy cloned
+    from that stops short of the panel (measured: 0-12% pickups instead of 100% on the desk
+    scene). A phase shorter than the window is filtered with the longest odd window it holds.
+    """
+    from mjxbench.demos.filters import SmoothingConfig, smooth
+
+    motion = np.diff(np.asarray(q, np.float64), axis=0)
+    out = np.empty_like(motion)
+    switches = np.flatnonzero(np.diff(suction_after[: len(motion)]) != 0) + 1
+    for segment in np.split(np.arange(len(motion)), switches):
+        window = min(smoothing.window, len(segment) - (1 - len(segment) % 2))
+        out[segment] = smooth(motion[segment], SmoothingConfig(window, smoothing.passes))
+    return out
+
+
+def demo_steps(episodes: Sequence, smoothing=None) -> DemoSteps:
+    """DemoSteps of demonstrations (mjxbench.demos.dataset.Episode or anything indexable alike).
+
+    `smoothing` is a mjxbench.demos.filters.SmoothingConfig (default: the paper's 25 x 2).
+    """
+    from mjxbench.demos.filters import SmoothingConfig
+
+    smoothing = smoothing or SmoothingConfig()
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("no demonstrations given; collect some with experiments/collect_demos.py")
+    n_joints = {int(ep.n_joints) for ep in episodes}
+    scenes = {ep.scene for ep in episodes}
+    if len(n_joints) > 1 or len(scenes) > 1:
+        raise ValueError(f"demonstrations mix scenes {sorted(scenes)} / arms with {sorted(n_joints)} joints; "
+                         "train on one scene at a time")
+    (n,) = n_joints
+    parts = []
+    for i, ep in enumerate(episodes):
+        t = ep.length
+        if t < 2:
+            raise ValueError(f"demonstration {i} (seed {ep.seed}) has {t} step; a transition needs 2")
+        feats = episode_features(ep)
+        q = np.asarray(ep["obs/joints"][:, :n], np.float64)
+        suction_after = ep["action/ee_delta"][:, SUCTION_COLUMN] > 0
+        cmd = suction_command(ep)
+        phase = (np.cumsum(cmd) > 0).astype(np.int32)
+        first_on = int(np.argmax(phase)) if phase.any() else t - 1
+        ee = np.asarray(ep["obs/ee"], np.float32)
+        steps = t - 1
+        parts.append(DemoSteps(
+            obs=feats[:-1],
+            next_obs=feats[1:],
+            ee=ee[:-1],
+            next_ee=ee[1:],
+            q=q[:-1].astype(np.float32),
+            dq=smoothed_motion(q, suction_after, smoothing).astype(np.float32),
+            suction=suction_after[:-1].astype(np.float32),
+            action=np.asarray(ep["action/joint_delta"][:-1], np.int32),
+            phase=phase[:-1],
+            next_phase=phase[1:],
+            grasp=np.repeat(ee[first_on][None], steps, 0),
+            placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], steps, 0),
+            episode=np.full(steps, i, np.int32),
+        ))
+    return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
+
+
+def load_demos(env, path=None, n: int | None = None, seed: int = 0) -> tuple[list, dict]:
+    """Demonstrations for `env`'s scene: the episode store at `path`, or `n` fresh scripted-expert ones.
+
+    Fresh ones are collected in `env`'s action space with mjxbench.demos.collect (successful
+    episodes only). -> (episodes, info: source, action_space, count, sha256 of their contents).
+    """
+    import hashlib
+
+    from mjxbench.demos.dataset import Dataset
+
+    if path is not None:
+        ds = Dataset(path)
+        if ds.scene != env.task.name:
+            raise ValueError(f"demonstrations in {path} are of scene {ds.scene!r}, not {env.task.name!r}; "
+                             f"pass --scene {ds.scene} or another --demos store")
+        if n is not None and n > len(ds):
+            raise ValueError(f"asked for {n} demonstrations but {path} holds {len(ds)}; collect more or lower n")
+        keys = ("obs/force", "obs/joints", "obs/object", "obs/ee", "action/joint_delta", "action/ee_delta")
+        episodes = [ds.load(i, keys) for i in range(len(ds) if n is None else n)]
+        info = {"source": str(path), "action_space": ds.config.get("action_space")}
+    else:
+        if n is None or n < 2:
+            raise ValueError(f"collecting demonstrations needs n >= 2 (a train/validation split), got {n}")
+        from mjxbench.demos.collect import collect_episodes
+
+        episodes = collect_episodes(env, n, seed=seed)
+        info = {"source": "scripted expert", "action_space": env.action_space, "seed": seed}
+    digest = hashlib.sha256()
+    for ep in episodes:
+        for key in ("obs/joints", "action/joint_delta", "action/ee_delta"):
+            digest.update(np.ascontiguousarray(ep[key]).tobytes())
+    return episodes, {**info, "count": len(episodes), "sha256": digest.hexdigest()}
+
+
+class Normalizer(NamedTuple):
+    """Per-feature standardisation fitted on training demonstrations (a pytree, not trained)."""
+
+    mean: jax.Array
+    std: jax.Array
+
+    @classmethod
+    def fit(cls, x, min_std: float = 1e-3) -> Normalizer:
+        # A feature that never varies in the demos (e.g. a fixed quaternion component) keeps a
+        # floor std so unseen variation at test time is not amplified without bound.
+        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+        if x.shape[0] < 2:
+            raise ValueError(f"need at least 2 samples to fit a normaliser, got {x.shape[0]}")
+        return cls(jnp.asarray(x.mean(0), jnp.float32), jnp.asarray(np.maximum(x.std(0), min_std), jnp.float32))
+
+    def __call__(self, x):
+        return (x - self.mean) / self.std
+
+    def inverse(self, z):
+        return z * self.std + self.mean
+
+
+def _check_hidden(hidden: Sequence[int]) -> tuple[int, ...]:
+    hidden = tuple(hidden)
+    if not hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
+        raise ValueError(f"hidden={hidden!r} must be a non-empty tuple of positive ints, e.g. (256, 256)")
+    return hidden
+
+
+class MLP(nn.Module):
+    """len(hidden) + 1 Dense layers, ReLU between them; the paper's 3 layers is hidden=(h, h)."""
+
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for width in _check_hidden(self.hidden):
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.out)(x)
+
+
+class QNetwork(nn.Module):
+    """Q(o, .) over the discrete actions; `dueling` splits the last layer into V and A heads."""
+
+    num_actions: int
+    hidden: Sequence[int] = (256, 256)
+    dueling: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        if not self.dueling:
+            return MLP(self.hidden, self.num_actions)(x)
+        for width in _check_hidden(self.hidden):
+            x = nn.relu(nn.Dense(width)(x))
+        value = nn.Dense(1, name="value")(x)
+        advantage = nn.Dense(self.num_actions, name="advantage")(x)
+        # Subtracting the mean advantage makes V and A identifiable (Wang et al. 2016).
+        return value + advantage - advantage.mean(axis=-1, keepdims=True)
