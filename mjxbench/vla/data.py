@@ -1,0 +1,358 @@
+"""Demonstrations -> cached backbone features -> training chunks for the VLA heads.
+
+An episode store (`mjxbench.demos.dataset`) recorded with camera images becomes, per frame:
+
+- pooled backbone features of the agent-view and wrist images, computed once and cached beside
+  the store in ``<store>/features/<backbone>_<H>x<W>/`` (one ``.npy`` per camera plus a
+  manifest of the episodes it covers, so a store that grew or a smaller selection reuses it);
+- the instruction's sentence embedding (``mjxbench.vla.text``);
+- the proprio state :func:`proprio` (cup position, orientation, suction command; ``STATE_DIM``);
+- the previous action (zeros at the episode start, as the chunked policy's carry);
+- a subtask phase label for pi0.5 (:func:`phase_labels`);
+
+and every frame t gets the action chunk ``a[t : t + horizon]``, padded past the episode's end
+with "hold still, suction as last commanded" (the demonstration is over: the panel is seated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from mjxbench.agents.networks import suction_command
+from mjxbench.demos.dataset import Dataset
+from mjxbench.envs.rotations import quat_to_mat
+from mjxbench.vla.backbone import cache_features, get_backbone, load_cached_features
+from mjxbench.vla.flow_head import Normalizer, normalize_batch
+from mjxbench.vla.text import embed_instructions
+
+FEATURES_DIR = "features"
+MANIFEST = "manifest.json"
+CAMERAS = ("agent", "wrist")
+# The heads' conditioning keys of each camera's features.
+CAMERA_KEYS = {"agent": "agent_image", "wrist": "wrist_image"}
+PHASE_NAMES = ("reach", "lift", "transport", "place", "release")
+ACTION_DIM = 7
+# Cup position (3), orientation as the first two columns of its rotation matrix (6) and the
+# suction command (1). The quaternion is no input: the cup points down, where w ~ 0 and the
+# recorded sign flips between q and -q (x spans -1..1 over the desk demos). The arm's joints are
+# left out so one head fits both scenes (their arms differ) and a LoRA adapter can carry it from
+# one to the other; whether the panel is attached is not recorded in the store (the wrist camera
+# shows it).
+STATE_DIM = 10
+_SUCTION = 6  # action column of the suction command
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    backbone: str = "efficientnet_lite0"
+    # Phase "place" starts when the panel is this close to where the demonstration leaves it:
+    # the expert's pre-place stand-off is 0.10 m plus up to 0.01 m of waypoint jitter.
+    place_radius: float = 0.11
+    # Smallest half-range of a normaliser: a dimension that barely moves in the demos (a quaternion
+    # component, an unused rotation axis) would otherwise blow small deviations up at test time.
+    min_half_range: float = 0.05
+    val_fraction: float = 0.1  # episodes held out for the validation loss (0: none)
+    split_seed: int = 0
+    feature_batch: int = 64  # images per backbone call while caching
+
+    def __post_init__(self):
+        if self.place_radius <= 0:
+            raise ValueError(f"DataConfig.place_radius={self.place_radius} must be > 0 (metres).")
+        if self.min_half_range <= 0:
+            raise ValueError(f"DataConfig.min_half_range={self.min_half_range} must be > 0.")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"DataConfig.val_fraction={self.val_fraction} must be in [0, 1).")
+        if self.feature_batch < 1:
+            raise ValueError(f"DataConfig.feature_batch={self.feature_batch} must be >= 1.")
+
+
+# --------------------------------------------------------------------------------------------
+# Proprio state, previous actions, phases
+# --------------------------------------------------------------------------------------------
+
+
+def proprio(ee: jax.Array, suction_cmd: jax.Array) -> jax.Array:
+    """(..., STATE_DIM) state from the cup pose ee (..., 7: pos, quat wxyz) and suction (...,)."""
+    rot = quat_to_mat(jnp.asarray(ee[..., 3:]))
+    parts = [jnp.asarray(ee[..., :3]), rot[..., :, 0], rot[..., :, 1], jnp.asarray(suction_cmd)[..., None]]
+    return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
+
+
+def obs_state(obs: dict) -> jax.Array:
+    """The state of an env observation (obs["suction"][0] is the command in force)."""
+    return proprio(obs["ee"], obs["suction"][..., 0])
+
+
+def previous_actions(actions: np.ndarray) -> np.ndarray:
+    """(T, 7) the action executed before each step; zeros before the first (the policy's carry)."""
+    return np.concatenate([np.zeros_like(actions[:1]), actions[:-1]]).astype(np.float32)
+
+
+def phase_labels(episode, place_radius: float) -> np.ndarray:
+    """(T,) int32 subtask of each step: 0 reach, 1 lift, 2 transport, 3 place, 4 release.
+
+    From the suction command of the step's own action and the latched pickup flag of the state
+    it starts from: reach until suction is first commanded; lift while it is on and the panel
+    has not yet been lifted clear; then transport, or place once the panel is within
+    ``place_radius`` of where the demonstration leaves it; release from the first step after
+    the suction is switched off again.
+    """
+    cmd = episode["action/ee_delta"][:, _SUCTION] > 0
+    ever_on = np.maximum.accumulate(cmd)
+    # stage/* hold the flags after each step; the step starting at t sees those after step t-1.
+    picked = np.concatenate([[False], episode["stage/pickup"][:-1]])
+    panel = episode["obs/object"][:, :3]
+    near = np.linalg.norm(panel - panel[-1], axis=1) < place_radius
+    phase = np.zeros(len(cmd), np.int32)
+    phase[cmd & ~picked] = 1
+    phase[cmd & picked] = 2
+    phase[cmd & picked & near] = 3
+    phase[ever_on & ~cmd] = 4
+    return phase
+
+
+# --------------------------------------------------------------------------------------------
+# Feature cache
+# --------------------------------------------------------------------------------------------
+
+
+def require_images(ds: Dataset) -> None:
+    """Raise a ValueError saying how to recollect when the store has no camera images."""
+    missing = [f"images/{c}" for c in CAMERAS if f"images/{c}" not in ds.fields]
+    if missing:
+        raise ValueError(
+            f"demonstrations in {ds.path} have no camera images ({', '.join(missing)} absent; fields: "
+            f"{list(ds.fields)}). The VLA heads see images: recollect with images, e.g. "
+            f"python experiments/collect_demos.py --scene {ds.scene} --n {len(ds)} --out {ds.path}_img "
+            "--collect.image-size 64"
+        )
+
+
+def _image_size(ds: Dataset, camera: str) -> tuple[int, int]:
+    shape = ds.load(0, [f"images/{camera}"])[f"images/{camera}"].shape
+    return int(shape[1]), int(shape[2])
+
+
+def feature_cache_dir(ds: Dataset, backbone: str) -> Path:
+    h, w = _image_size(ds, "agent")
+    return ds.path / FEATURES_DIR / f"{backbone}_{h}x{w}"
+
+
+def _read_manifest(directory: Path) -> dict | None:
+    try:
+        manifest = json.loads((directory / MANIFEST).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    return manifest if isinstance(manifest, dict) and "episodes" in manifest else None
+
+
+def _write_manifest(directory: Path, manifest: dict) -> None:
+    # Written last and atomically: a manifest exists only for complete feature files.
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{MANIFEST}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(manifest, f, indent=1)
+    os.replace(tmp, directory / MANIFEST)
+
+
+def cached_features(ds: Dataset, positions: Sequence[int], cfg: DataConfig = DataConfig()) -> dict[str, np.ndarray]:
+    """Per-frame pooled features {"agent", "wrist"}: (sum of lengths, D) for episodes ``positions``.
+
+    ``positions`` index ``ds`` (0 = its first episode). Features come from the cache beside the
+    store when it covers those episodes with the same lengths; otherwise the union of what it held
+    and what was asked is computed with the frozen backbone and cached.
+    """
+    require_images(ds)
+    positions = [int(p) for p in positions]
+    if not positions:
+        raise ValueError("cached_features needs at least one episode position")
+    store_idx, lengths = ds.indices, ds.lengths
+    directory = feature_cache_dir(ds, cfg.backbone)
+    manifest = _read_manifest(directory)
+    wanted = {store_idx[p]: lengths[p] for p in positions}
+    cached = (
+        {} if manifest is None else {int(i): n for i, n in zip(manifest["episodes"], manifest["lengths"], strict=True)}
+    )
+    if any(cached.get(i) != n for i, n in wanted.items()):
+        keep = {i: n for i, n in cached.items() if i in store_idx and lengths[store_idx.index(i)] == n}
+        _compute_cache(ds, directory, sorted({**keep, **wanted}), cfg)
+        manifest = _read_manifest(directory)
+    episodes, ep_lengths = manifest["episodes"], manifest["lengths"]
+    offsets = np.concatenate([[0], np.cumsum(ep_lengths)])
+    where = {int(i): k for k, i in enumerate(episodes)}
+    rows = np.concatenate([np.arange(offsets[where[i]], offsets[where[i] + 1]) for i in wanted])
+    out = {}
+    for camera in CAMERAS:
+        feats = load_cached_features(
+            directory / f"{camera}.npy", backbone=cfg.backbone, count=int(offsets[-1]), pooled=True
+        )
+        out[camera] = np.asarray(feats[rows], np.float32)
+    return out
+
+
+def _compute_cache(ds: Dataset, directory: Path, store_indices: list[int], cfg: DataConfig) -> None:
+    position = {i: p for p, i in enumerate(ds.indices)}
+    images = {c: [] for c in CAMERAS}
+    for i in tqdm(store_indices, desc=f"load images {ds.path.name}", unit="ep", leave=False):
+        ep = ds.load(position[i], [f"images/{c}" for c in CAMERAS])
+        for c in CAMERAS:
+            images[c].append(ep[f"images/{c}"])
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / MANIFEST).unlink(missing_ok=True)
+    backbone = get_backbone(cfg.backbone)
+    for c in tqdm(CAMERAS, desc=f"{cfg.backbone} features", unit="camera", leave=False):
+        cache_features(np.concatenate(images[c]), backbone, directory / f"{c}.npy", batch_size=cfg.feature_batch)
+    lengths = [ds.lengths[position[i]] for i in store_indices]
+    _write_manifest(directory, {"episodes": store_indices, "lengths": lengths, "backbone": cfg.backbone})
+
+
+# --------------------------------------------------------------------------------------------
+# Frames and chunks
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Frames:
+    """Per-frame arrays of a set of demonstrations, episodes back to back (raw units)."""
+
+    agent_image: np.ndarray  # (N, D)
+    wrist_image: np.ndarray  # (N, D)
+    instruction: np.ndarray  # (N, 384)
+    state: np.ndarray  # (N, STATE_DIM)
+    action: np.ndarray  # (N, 7)
+    prev_action: np.ndarray  # (N, 7)
+    phase: np.ndarray  # (N,) int32
+    lengths: tuple[int, ...]  # per episode
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.lengths)
+
+    def __len__(self) -> int:
+        return int(sum(self.lengths))
+
+    def select(self, episodes: Sequence[int]) -> Frames:
+        """The frames of the given episode positions, in that order."""
+        offsets = np.concatenate([[0], np.cumsum(self.lengths)])
+        rows = np.concatenate([np.arange(offsets[e], offsets[e + 1]) for e in episodes]) if len(episodes) else []
+        rows = np.asarray(rows, np.int64)
+        arrays = {f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self) if f.name != "lengths"}
+        return Frames(**arrays, lengths=tuple(self.lengths[e] for e in episodes))
+
+    def split(self, val_fraction: float, seed: int) -> tuple[Frames, Frames | None]:
+        """(train, val) by episode; val is None when ``val_fraction`` leaves it empty."""
+        n_val = 0 if val_fraction == 0 or self.n_episodes < 2 else max(1, round(val_fraction * self.n_episodes))
+        n_val = min(n_val, self.n_episodes - 1)
+        order = np.random.default_rng(seed).permutation(self.n_episodes)
+        train = self.select(sorted(order[n_val:].tolist()))
+        return train, (self.select(sorted(order[:n_val].tolist())) if n_val else None)
+
+
+def load_frames(ds: Dataset, n: int | None = None, cfg: DataConfig = DataConfig()) -> Frames:
+    """Frames of the first ``n`` episodes of ``ds`` (all when None), features from the cache."""
+    if n is not None and not 1 <= n <= len(ds):
+        raise ValueError(f"asked for {n} demonstrations but {ds.path} holds {len(ds)}; collect more or pass fewer")
+    positions = list(range(len(ds) if n is None else n))
+    feats = cached_features(ds, positions, cfg)
+    texts = [ds.instructions[p] for p in positions]
+    table = dict(zip(dict.fromkeys(texts), embed_instructions(list(dict.fromkeys(texts))), strict=True))
+    parts = {k: [] for k in ("instruction", "ee", "suction", "action", "prev_action", "phase")}
+    for p in tqdm(positions, desc=f"load demos {ds.path.name}", unit="ep", leave=False):
+        ep = ds.load(p, ["obs/ee", "obs/object", "action/ee_delta", "stage/pickup"])
+        parts["instruction"].append(np.broadcast_to(table[texts[p]], (ep.length, table[texts[p]].shape[-1])))
+        parts["ee"].append(ep["obs/ee"])
+        parts["suction"].append(suction_command(ep))
+        parts["action"].append(ep["action/ee_delta"].astype(np.float32))
+        parts["prev_action"].append(previous_actions(ep["action/ee_delta"]))
+        parts["phase"].append(phase_labels(ep, cfg.place_radius))
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    # One call over all frames: per-episode calls would compile the jnp ops once per length.
+    state = np.asarray(proprio(arrays.pop("ee"), arrays.pop("suction")))
+    return Frames(
+        agent_image=feats["agent"],
+        wrist_image=feats["wrist"],
+        state=state,
+        **arrays,
+        lengths=tuple(ds.lengths[p] for p in positions),
+    )
+
+
+def action_chunks(frames: Frames, horizon: int) -> np.ndarray:
+    """(N, horizon, 7): actions t .. t+horizon-1 of each frame's episode, padded past its end.
+
+    Padding holds the cup still with the episode's last suction command, what a finished
+    demonstration would go on doing.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon={horizon} must be >= 1")
+    chunks = []
+    start = 0
+    for length in frames.lengths:
+        actions = frames.action[start : start + length]
+        pad = np.zeros((horizon - 1, ACTION_DIM), np.float32)
+        pad[:, _SUCTION] = actions[-1, _SUCTION]
+        padded = np.concatenate([actions, pad])
+        idx = np.arange(length)[:, None] + np.arange(horizon)[None, :]
+        chunks.append(padded[idx])
+        start += length
+    return np.concatenate(chunks).astype(np.float32)
+
+
+def fit_normalizer(x: np.ndarray, min_half_range: float) -> Normalizer:
+    """Quantile normaliser (1st/99th percentile -> -1/+1) with a floor on each half-range."""
+    x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+    q01, q99 = np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0)
+    center, half = (q01 + q99) / 2, np.maximum((q99 - q01) / 2, min_half_range)
+    return Normalizer.from_quantiles(center - half, center + half)
+
+
+def fit_normalizers(frames: Frames, cfg: DataConfig = DataConfig()) -> tuple[Normalizer, Normalizer]:
+    """(state_norm, action_norm) from the training frames."""
+    return fit_normalizer(frames.state, cfg.min_half_range), fit_normalizer(frames.action, cfg.min_half_range)
+
+
+def training_batch(
+    frames: Frames, variant, state_norm: Normalizer, action_norm: Normalizer
+) -> dict[str, dict[str, jax.Array] | jax.Array]:
+    """Every frame as one normalised training example for ``variant``: {"cond", "actions"}.
+
+    The cond dict holds exactly what the variant's head reads (no wrist features for openvla;
+    phase labels only where the head predicts phases).
+    """
+    c = variant.config
+    if frames.state.shape[-1] != c.state_dim:
+        raise ValueError(
+            f"frames carry a {frames.state.shape[-1]}-d state but {variant.name}'s head expects "
+            f"state_dim={c.state_dim}; build the variant with state_dim={STATE_DIM}"
+        )
+    if frames.agent_image.shape[-1] != c.image_dim:
+        raise ValueError(
+            f"cached image features are {frames.agent_image.shape[-1]}-d but {variant.name}'s head "
+            f"expects image_dim={c.image_dim}"
+        )
+    available = {
+        "agent_image": frames.agent_image,
+        "wrist_image": frames.wrist_image,
+        "instruction": frames.instruction,
+        "state": frames.state,
+        "prev_action": frames.prev_action,
+    }
+    cond = {k: jnp.asarray(available[k]) for k in c.feature_dims}
+    if c.num_phases:
+        if c.num_phases < len(PHASE_NAMES):
+            raise ValueError(
+                f"{variant.name} has num_phases={c.num_phases} but the labels use {len(PHASE_NAMES)} "
+                f"phases {PHASE_NAMES}; build it with num_phases={len(PHASE_NAMES)}"
+            )
+        cond["phase"] = jnp.asarray(frames.phase)
+    batch = {"cond": cond, "actions": jnp.asarray(action_chunks(frames, c.horizon))}
+    return normalize_batch(batch, state_norm, action_norm)

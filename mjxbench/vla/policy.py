@@ -1,0 +1,266 @@
+"""The VLA heads as evaluable policies: images in the observation, frozen backbone, chunked head.
+
+The evaluator hands a policy only ``state.obs``, so camera images must be part of it:
+:class:`VisionEnv` wraps an env and adds ``obs["images/agent"]`` / ``obs["images/wrist"]``
+(uint8), rendered from the MJX data by the same pure-JAX renderer and state the demonstration
+collector used, so the policy sees at test time exactly the pictures it was trained on.
+
+:func:`make_vla_policy` turns a variant into a ``Policy``: at every replanning step it computes
+the backbone features of the images (inside a ``lax.cond`` on the carried step counter, which
+stays unbatched under the evaluator's vmap, so the backbone and the head run only every
+``replan_every`` steps) and executes the chunk through ``variants.make_chunked_policy``. Its
+params are ``{"head": make_policy_params(...), "backbone": frozen variables, "instruction": (384,)}``.
+
+Policy checkpoints (:func:`save_policy`) hold the head and its normalisers plus meta naming the
+variant, its head config, scene, camera sizes, backbone and replanning period; :func:`load_policy`
+rebuilds the policy from them and refuses another scene or action space.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import shutil
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.policies import Policy
+from mjxbench.vla.backbone import get_backbone
+from mjxbench.vla.data import CAMERA_KEYS, obs_state
+from mjxbench.vla.flow_head import FlowHeadConfig, Normalizer
+from mjxbench.vla.text import embed_instructions
+from mjxbench.vla.variants import TokenVariant, make_chunked_policy, make_policy_params, make_variant
+
+POLICY_KIND = "mjxbench.vla.policy"
+POLICY_DIR = "policy"  # the policy checkpoint inside a finetune_flow_head.py run directory
+ACTION_SPACE = "ee_delta"
+
+
+class VisionEnv:
+    """``env`` with camera images in every observation; everything else is delegated.
+
+    ``obs["images/agent"]`` (image_size x image_size x 3) and ``obs["images/wrist"]`` (wrist_size,
+    default image_size) are rendered from ``state.data`` after reset and after every step.
+    """
+
+    def __init__(self, env, image_size: int, wrist_size: int | None = None):
+        from mjxbench.envs.render import make_renderer
+
+        wrist_size = image_size if wrist_size is None else wrist_size
+        for name, size in (("image_size", image_size), ("wrist_size", wrist_size)):
+            if not isinstance(size, int) or size < 8:
+                raise ValueError(f"VisionEnv {name}={size!r} must be an int >= 8 pixels.")
+        self.env = env
+        self.image_size, self.wrist_size = image_size, wrist_size
+        self._render = {
+            "agent": make_renderer(env.mj_model, "agentview", image_size, image_size),
+            "wrist": make_renderer(env.mj_model, "wrist", wrist_size, wrist_size),
+        }
+
+    def __getattr__(self, name):
+        # Only reached for attributes VisionEnv lacks: task, action_space, episode_steps, ...
+        if name == "env":  # not set yet (e.g. mid-copy): no recursion into ourselves
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def _with_images(self, state):
+        images = {f"images/{cam}": render(state.data)[0] for cam, render in self._render.items()}
+        return state.replace(obs={**state.obs, **images})
+
+    def reset(self, rng):
+        return self._with_images(self.env.reset(rng))
+
+    def step(self, state, action):
+        return self._with_images(self.env.step(state, action))
+
+    @property
+    def observation_size(self):
+        return {k: v.shape for k, v in jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.items()}
+
+
+def _check_images(obs, cameras, sizes: Mapping[str, int]):
+    for cam in cameras:
+        key = f"images/{cam}"
+        if key not in obs:
+            raise ValueError(
+                f"the observation has no {key!r} (keys: {sorted(obs)}); a VLA policy needs camera images: "
+                f"evaluate it on mjxbench.vla.policy.VisionEnv(env, image_size={sizes['agent']}, "
+                f"wrist_size={sizes['wrist']}) (wrap_env(env, checkpoint) reads the sizes from a checkpoint)"
+            )
+        shape = tuple(obs[key].shape[-3:])
+        if shape != (sizes[cam], sizes[cam], 3):
+            raise ValueError(
+                f"obs[{key!r}] is {shape} but the head was trained on {sizes[cam]}x{sizes[cam]} images; "
+                f"build the VisionEnv with the checkpoint's sizes"
+            )
+
+
+def make_vla_policy(
+    variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None
+) -> Policy:
+    """Policy for ``VisionEnv`` observations; params from :func:`vla_params`.
+
+    ``image_sizes`` ({"agent": S, "wrist": S}) makes a wrong camera size fail at trace time
+    instead of silently feeding the head features of pictures it never saw.
+    """
+    policy_fn, init_carry = make_chunked_policy(variant, replan_every)
+    bb = get_backbone(backbone)
+    cameras = [cam for cam, key in CAMERA_KEYS.items() if key in variant.config.feature_dims]
+    dim = variant.config.image_dim
+
+    def init(params, obs, key):
+        return init_carry(())
+
+    def apply(params, obs, carry, key):
+        if image_sizes is not None:
+            _check_images(obs, cameras, image_sizes)
+
+        def features():
+            out = {}
+            for cam in cameras:  # one call per camera: the wrist view may have another size
+                images = obs[f"images/{cam}"]
+                flat = bb.features(params["backbone"], images.reshape(-1, *images.shape[-3:]))
+                out[CAMERA_KEYS[cam]] = flat.reshape(*images.shape[:-3], dim)
+            return out
+
+        def stale():
+            # Not replanning: the chunked policy reads its carried chunk, not these.
+            return {CAMERA_KEYS[cam]: jnp.zeros((*obs[f"images/{cam}"].shape[:-3], dim)) for cam in cameras}
+
+        replan = carry["step"] % replan_every == 0
+        obs_features = jax.lax.cond(replan, features, stale)
+        state = obs_state(obs)
+        obs_features["state"] = state
+        obs_features["instruction"] = jnp.broadcast_to(
+            params["instruction"], (*state.shape[:-1], variant.config.text_dim)
+        )
+        return policy_fn(params["head"], obs_features, carry, key)
+
+    return Policy(init=init, apply=apply)
+
+
+def vla_params(head: Mapping[str, Any], instruction: str, backbone: str = "efficientnet_lite0") -> dict:
+    """Params of :func:`make_vla_policy`: the head, the backbone's variables, the embedded instruction."""
+    return {
+        "head": head,
+        "backbone": get_backbone(backbone).variables(),
+        "instruction": jnp.asarray(embed_instructions([instruction])[0]),
+    }
+
+
+def variant_spec(variant) -> dict:
+    """JSON description from which :func:`variant_from_spec` rebuilds the variant exactly."""
+    spec = {"name": variant.name, "config": dataclasses.asdict(variant.config)}
+    if isinstance(variant, TokenVariant):
+        spec["num_bins"] = variant.num_bins
+    return spec
+
+
+def variant_from_spec(spec: Mapping[str, Any]):
+    extra = {"num_bins": spec["num_bins"]} if "num_bins" in spec else {}
+    return make_variant(spec["name"], **spec["config"], **extra)
+
+
+def _policy_like(variant) -> dict:
+    c: FlowHeadConfig = variant.config
+    return make_policy_params(
+        variant,
+        variant.init(jax.random.PRNGKey(0)),
+        Normalizer.identity(c.state_dim),
+        Normalizer.identity(c.action_dim),
+    )
+
+
+def save_policy(path, step: int, variant, head: Mapping[str, Any], meta: Mapping[str, Any]) -> pathlib.Path:
+    """Write a policy checkpoint: ``head`` from make_policy_params, meta with the fields
+    scene, image_size, wrist_size, backbone, replan_every (and any provenance).
+
+    Replaces an earlier policy checkpoint at ``path``; refuses to overwrite anything else.
+    """
+    required = ("scene", "image_size", "wrist_size", "backbone", "replan_every")
+    missing = [k for k in required if k not in meta]
+    if missing:
+        raise ValueError(f"save_policy: meta lacks {missing}; a policy checkpoint needs {list(required)}")
+    full = {**meta, "kind": POLICY_KIND, "variant": variant_spec(variant), "action_space": ACTION_SPACE}
+    path = pathlib.Path(path)
+    if path.exists() and any(path.iterdir()):
+        # A policy checkpoint is derived from the train state (a resumed or rerun training
+        # rewrites it); anything else there is not ours to delete.
+        read_policy_meta(path)
+        shutil.rmtree(path)
+    return ckpt.save(path, step, head, full, max_to_keep=1)
+
+
+def resolve_checkpoint(checkpoint) -> pathlib.Path:
+    """A run directory of finetune_flow_head.py means its policy checkpoint."""
+    path = pathlib.Path(checkpoint)
+    return path / POLICY_DIR if (path / POLICY_DIR).is_dir() else path
+
+
+def read_policy_meta(checkpoint) -> tuple[dict, int, pathlib.Path]:
+    """(meta, step, checkpoint dir) of a policy checkpoint; a clear error for anything else."""
+    path = resolve_checkpoint(checkpoint)
+    meta, step = ckpt.read_meta(path)
+    if meta.get("kind") != POLICY_KIND:
+        raise ckpt.CheckpointError(
+            f"{path} is not a VLA policy checkpoint (kind {meta.get('kind')!r}, trainer "
+            f"{meta.get('trainer')!r}); pass the run directory or <run>/{POLICY_DIR} written by "
+            "experiments/finetune_flow_head.py"
+        )
+    return meta, step, path
+
+
+def restore_policy(checkpoint, expect_variant: str | None = None):
+    """-> (variant, head params, meta) of a policy checkpoint.
+
+    ``expect_variant`` refuses a checkpoint of another variant (e.g. a pi0 head given to a pi05 run).
+    """
+    meta, step, path = read_policy_meta(checkpoint)
+    name = meta["variant"]["name"]
+    if expect_variant is not None and name != expect_variant:
+        raise ckpt.CheckpointError(
+            f"{path} holds a {name!r} head but this run is --variant {expect_variant}; pass --variant {name} "
+            f"or a checkpoint trained as {expect_variant}"
+        )
+    variant = variant_from_spec(meta["variant"])
+    head, meta, _ = ckpt.restore(path, like=_policy_like(variant), step=step)
+    return variant, head, meta
+
+
+def image_sizes(meta: Mapping[str, Any]) -> dict[str, int]:
+    return {"agent": int(meta["image_size"]), "wrist": int(meta["wrist_size"])}
+
+
+def wrap_env(env, checkpoint) -> VisionEnv:
+    """``env`` as the VisionEnv the checkpoint's policy needs (camera sizes from its meta)."""
+    meta, _, _ = read_policy_meta(checkpoint)
+    if isinstance(env, VisionEnv):
+        return env
+    return VisionEnv(env, int(meta["image_size"]), int(meta["wrist_size"]))
+
+
+def load_policy(env, checkpoint) -> tuple[Policy, dict]:
+    """-> (Policy, params) for ``env`` (a VisionEnv; see wrap_env) from a policy checkpoint.
+
+    Refuses a checkpoint trained on another scene or for another action space.
+    """
+    meta, _, path = read_policy_meta(checkpoint)
+    scene = env.task.name
+    if meta["scene"] != scene:
+        raise ckpt.CheckpointError(
+            f"{path} was trained on scene {meta['scene']!r}, not {scene!r}: evaluate it with --scene "
+            f"{meta['scene']}, or adapt it first: python experiments/finetune_flow_head.py --scene {scene} "
+            f"--variant {meta['variant']['name']} --from {path} --lora-rank 16"
+        )
+    if env.action_space != ACTION_SPACE:
+        raise ValueError(
+            f"VLA heads act in the {ACTION_SPACE!r} action space; the env uses {env.action_space!r}: "
+            f"build it with make({scene!r}, action_space={ACTION_SPACE!r})"
+        )
+    variant, head, meta = restore_policy(path)
+    policy = make_vla_policy(variant, int(meta["replan_every"]), meta["backbone"], image_sizes(meta))
+    return policy, vla_params(head, env.task.instruction, meta["backbone"])

@@ -1,0 +1,236 @@
+"""Trainer of the VLA heads on cached demonstration features: from scratch, or LoRA adaptation.
+
+Every chunk of ``steps_per_chunk`` optimiser steps is one jitted ``lax.scan`` (uniform minibatches
+drawn on device from the normalised training examples of ``mjxbench.vla.data.training_batch``);
+``mjxbench.agents.checkpoint.run_resumable`` runs the chunks with a progress bar, orbax
+checkpoints and resume, and keeps one history row per chunk (mean training metrics over the chunk,
+the validation loss at its end with a fixed key, so the validation curve is comparable).
+
+With ``lora_rank > 0`` only adapters on the transformer trunk's kernels (``lora.trunk_targets``,
+openpi's attention + MLP choice) are optimised; the base head is an argument of the jitted chunk,
+merged inside the loss with its gradient stopped, so it stays frozen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import traverse_util
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.vla.lora import lora_init, lora_merge, trunk_targets
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 400
+    batch_size: int = 32
+    learning_rate: float = 3e-4  # peak, after linear warmup; cosine decay to final_lr_fraction
+    warmup_steps: int = 40
+    final_lr_fraction: float = 0.1
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0  # global norm
+    steps_per_chunk: int = 25  # optimiser steps per jitted chunk = per history row / bar tick
+    checkpoint_every: int = 4  # chunks
+    seed: int = 0
+    lora_rank: int = 0  # > 0: train only rank-r adapters on a frozen base (needs a base head)
+    lora_alpha: float | None = None  # adapter scale alpha / rank; None: alpha = rank
+    val_examples: int = 256  # validation examples scored after every chunk
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "steps_per_chunk", "checkpoint_every", "val_examples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1.")
+        if self.steps % self.steps_per_chunk:
+            raise ValueError(
+                f"TrainConfig.steps={self.steps} must be a multiple of steps_per_chunk={self.steps_per_chunk} "
+                f"(e.g. {math.ceil(self.steps / self.steps_per_chunk) * self.steps_per_chunk})."
+            )
+        if not self.learning_rate > 0:
+            raise ValueError(f"TrainConfig.learning_rate={self.learning_rate} must be > 0.")
+        if not 0 <= self.warmup_steps <= self.steps:
+            raise ValueError(f"TrainConfig.warmup_steps={self.warmup_steps} must be in [0, steps={self.steps}].")
+        if not 0 <= self.final_lr_fraction <= 1:
+            raise ValueError(f"TrainConfig.final_lr_fraction={self.final_lr_fraction} must be in [0, 1].")
+        if self.lora_rank < 0:
+            raise ValueError(f"TrainConfig.lora_rank={self.lora_rank} must be >= 0 (0: train the whole head).")
+
+    @property
+    def chunks(self) -> int:
+        return self.steps // self.steps_per_chunk
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=cfg.learning_rate,
+        warmup_steps=cfg.warmup_steps,
+        decay_steps=cfg.steps,
+        end_value=cfg.learning_rate * cfg.final_lr_fraction,
+    )
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(schedule, weight_decay=cfg.weight_decay))
+
+
+def max_lora_rank(base_params) -> tuple[int, str]:
+    """(largest rank every adapted trunk kernel can hold, the narrowest kernel's path)."""
+    flat = traverse_util.flatten_dict(base_params)
+    # LoRA reads a kernel as a (fan_in, fan_out) matrix; its rank is bounded by the smaller side.
+    sizes = {
+        "/".join(p): min(math.prod(leaf.shape[:-1]), leaf.shape[-1])
+        for p, leaf in flat.items()
+        if trunk_targets(p, leaf)
+    }
+    if not sizes:
+        raise ValueError("the head has no transformer trunk kernels to adapt with LoRA")
+    narrowest = min(sizes, key=sizes.get)
+    return sizes[narrowest], narrowest
+
+
+def check_lora_rank(base_params, rank: int) -> None:
+    """Raise a ValueError naming the limit when ``rank`` cannot fit the head's trunk kernels."""
+    limit, where = max_lora_rank(base_params)
+    if not 1 <= rank <= limit:
+        raise ValueError(
+            f"--lora-rank {rank} does not fit this head: its trunk kernels allow ranks 1..{limit} "
+            f"(the narrowest, {where}, is {limit} wide); pass --lora-rank between 1 and {limit}"
+        )
+
+
+def init_train_state(variant, cfg: TrainConfig, base=None) -> dict:
+    """{"params": trainable tree, "opt": optimiser state, "key"}: the pytree checkpoints hold.
+
+    ``base``: a trained head's params. With ``lora_rank`` the trainable tree is the adapters
+    (zero-initialised B, so training starts exactly at ``base``); without, a copy of ``base``
+    (full fine-tuning) or, when None, a fresh initialisation.
+    """
+    key = jax.random.PRNGKey(cfg.seed)
+    init_key, key = jax.random.split(key)
+    if cfg.lora_rank:
+        if base is None:
+            raise ValueError(
+                f"lora_rank={cfg.lora_rank} trains adapters on a frozen, already trained head: "
+                "pass --from CHECKPOINT (a head trained on another scene), or --lora-rank 0"
+            )
+        check_lora_rank(base, cfg.lora_rank)
+        params = lora_init(base, cfg.lora_rank, init_key, trunk_targets, cfg.lora_alpha)
+    else:
+        params = variant.init(init_key) if base is None else base
+    return {"params": params, "opt": make_optimizer(cfg).init(params), "key": key}
+
+
+def head_params(state: Mapping[str, Any], cfg: TrainConfig, base=None):
+    """The head's weights after training: the trained tree, or ``base`` with the adapters merged."""
+    return lora_merge(base, state["params"]) if cfg.lora_rank else state["params"]
+
+
+def validation_subset(batch: Mapping[str, Any] | None, n: int):
+    """At most ``n`` examples spread evenly over ``batch`` (all of it when smaller)."""
+    if batch is None:
+        return None
+    total = batch["actions"].shape[0]
+    idx = np.unique(np.linspace(0, total - 1, min(n, total)).astype(np.int64))
+    return jax.tree.map(lambda x: x[idx], batch)
+
+
+def make_chunk(variant, cfg: TrainConfig):
+    """-> chunk(state, train, val, base) -> (state, metrics): ``steps_per_chunk`` optimiser steps."""
+    optimizer = make_optimizer(cfg)
+
+    def loss(params, base, batch, key):
+        head = lora_merge(base, params) if cfg.lora_rank else params
+        return variant.loss(head, batch, key)
+
+    def chunk(state, train, val, base):
+        n = train["actions"].shape[0]
+
+        def step(carry, _):
+            params, opt, key = carry
+            key, k_idx, k_loss = jax.random.split(key, 3)
+            idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, n)
+            batch = jax.tree.map(lambda x: x[idx], train)
+            (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params, base, batch, k_loss)
+            updates, opt = optimizer.update(grads, opt, params)
+            metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+            return (optax.apply_updates(params, updates), opt, key), metrics
+
+        carry = (state["params"], state["opt"], state["key"])
+        (params, opt, key), metrics = jax.lax.scan(step, carry, None, length=cfg.steps_per_chunk)
+        out = {f"train_{k}": jnp.mean(v) for k, v in metrics.items()}
+        if val is not None:
+            # One fixed key: the validation curve moves only when the weights do.
+            _, val_metrics = loss(params, base, val, jax.random.PRNGKey(cfg.seed + 1))
+            out.update({f"val_{k}": v for k, v in val_metrics.items()})
+        return {"params": params, "opt": opt, "key": key}, out
+
+    return chunk
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    head: Any  # trained head params (adapters merged)
+    history: list[dict]
+    steps_per_second: float | None  # after the first (compiling) chunk; None if it was the only one
+    seconds: float
+    compile_seconds: float | None  # first chunk of this process (compile + run)
+
+
+def fit(
+    variant,
+    train_batch: Mapping[str, Any],
+    val_batch: Mapping[str, Any] | None,
+    cfg: TrainConfig,
+    *,
+    directory,
+    meta: Mapping[str, Any],
+    resume: bool = False,
+    base=None,
+) -> TrainResult:
+    """Train ``variant`` on normalised examples; checkpoints under ``directory`` (resumable).
+
+    ``meta`` identifies the run: resuming from a checkpoint with other meta raises CheckpointError.
+    """
+    state = init_train_state(variant, cfg, base)
+    val = validation_subset(val_batch, cfg.val_examples)
+    jitted = jax.jit(make_chunk(variant, cfg))
+    durations: list[float] = []
+
+    def timed_chunk(state):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(jitted(state, train_batch, val, base))
+        durations.append(time.perf_counter() - t0)
+        return out
+
+    def postfix(_, row):
+        shown = {"loss": f"{row['train_loss']:.3g}"}
+        if "val_loss" in row:
+            shown["val"] = f"{row['val_loss']:.3g}"
+        return shown
+
+    t0 = time.perf_counter()
+    state, history = ckpt.run_resumable(
+        [("fit", timed_chunk, cfg.chunks)],
+        state,
+        directory=directory,
+        meta=meta,
+        resume=resume,
+        every=cfg.checkpoint_every,
+        postfix=postfix,
+        desc=f"{variant.name} ({f'LoRA r={cfg.lora_rank}' if cfg.lora_rank else 'full'})",
+    )
+    seconds = time.perf_counter() - t0
+    rate = cfg.steps_per_chunk * (len(durations) - 1) / sum(durations[1:]) if len(durations) > 1 else None
+    return TrainResult(
+        head=head_params(state, cfg, base),
+        history=history,
+        steps_per_second=rate,
+        seconds=seconds,
+        compile_seconds=durations[0] if durations else None,
+    )

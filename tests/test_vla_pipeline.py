@@ -1,0 +1,188 @@
+"""VLA pipeline on real rendered desk demos: feature cache, chunks, training, LoRA, evaluation, errors."""
+
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from mjxbench.agents.checkpoint import CheckpointError
+from mjxbench.demos.collect import CollectConfig, Collector
+from mjxbench.demos.dataset import Dataset, Episode, EpisodeWriter
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.vla import data as vdata
+from mjxbench.vla.backbone import get_backbone
+from mjxbench.vla.policy import (
+    VisionEnv,
+    load_policy,
+    make_vla_policy,
+    read_policy_meta,
+    restore_policy,
+    save_policy,
+    wrap_env,
+)
+from mjxbench.vla.train import TrainConfig, check_lora_rank, fit, init_train_state
+from mjxbench.vla.variants import make_policy_params, make_variant
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import finetune_flow_head  # noqa: E402
+
+pytestmark = pytest.mark.slow  # collects demos and compiles the evaluator with the backbone inside
+
+SIZE = 32  # the backbone's smallest input
+TINY = dict(state_dim=vdata.STATE_DIM, width=32, depth=1, num_heads=2, mlp_dim=64, horizon=8, num_steps=4)
+CFG = TrainConfig(steps=60, steps_per_chunk=20, batch_size=16, learning_rate=3e-3, warmup_steps=5, checkpoint_every=1)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("desk", perturbation="paper")
+
+
+@pytest.fixture(scope="module")
+def episodes(env):
+    return list(Collector(env, config=CollectConfig(batch_size=2, max_steps=100, image_size=SIZE)).episodes(2))
+
+
+def _store(path, episodes, env, images=True):
+    with EpisodeWriter(path, "desk", {"image_size": SIZE if images else None}) as writer:
+        for ep in episodes:
+            arrays = {k: v for k, v in ep.arrays.items() if images or not k.startswith("images/")}
+            writer.write(Episode(arrays, ep.instruction, ep.scene, ep.seed, ep.success, ep.n_joints))
+    return Dataset(path)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, episodes, env):
+    return _store(tmp_path_factory.mktemp("vla") / "desk2", episodes, env)
+
+
+@pytest.fixture(scope="module")
+def frames(store):
+    return vdata.load_frames(store)
+
+
+@pytest.fixture(scope="module")
+def variant():
+    return make_variant("pi0", **TINY)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, frames, variant):
+    state_norm, action_norm = vdata.fit_normalizers(frames)
+    batch = vdata.training_batch(frames, variant, state_norm, action_norm)
+    directory = tmp_path_factory.mktemp("ckpt") / "train"
+    result = fit(variant, batch, batch, CFG, directory=directory, meta={"run": "test"})
+    head = make_policy_params(variant, result.head, state_norm, action_norm)
+    policy_dir = directory.parent / "policy"
+    meta = {
+        "scene": "desk",
+        "image_size": SIZE,
+        "wrist_size": SIZE,
+        "backbone": "efficientnet_lite0",
+        "replan_every": 4,
+    }
+    save_policy(policy_dir, CFG.steps, variant, head, meta)
+    return {"result": result, "head": head, "batch": batch, "train_dir": directory, "policy_dir": policy_dir}
+
+
+def test_feature_cache_round_trip(store, episodes):
+    feats = vdata.cached_features(store, [0, 1])
+    n0, n1 = store.lengths
+    assert feats["agent"].shape == (n0 + n1, 1280) and feats["wrist"].shape == (n0 + n1, 1280)
+    bb = get_backbone("efficientnet_lite0")
+    direct = np.asarray(bb.features(bb.variables(), episodes[1]["images/wrist"][:4]))
+    np.testing.assert_allclose(feats["wrist"][n0 : n0 + 4], direct, rtol=1e-5, atol=1e-5)
+    cache = vdata.feature_cache_dir(store, "efficientnet_lite0")
+    stamp = (cache / "agent.npy").stat().st_mtime_ns
+    again = vdata.cached_features(store, [1])  # a subset of what is cached: read, not recomputed
+    assert (cache / "agent.npy").stat().st_mtime_ns == stamp
+    np.testing.assert_array_equal(again["agent"], feats["agent"][n0:])
+    assert not np.allclose(feats["agent"][0], feats["agent"][n0 - 1])  # frames differ
+
+
+def test_frames_phases_and_chunks(frames, store):
+    assert frames.lengths == store.lengths and frames.state.shape == (len(frames), vdata.STATE_DIM)
+    n0 = frames.lengths[0]
+    for ep in (frames.select([0]), frames.select([1])):
+        assert ep.phase[0] == 0 and ep.phase[-1] == 4
+        assert np.all(np.diff(ep.phase) >= 0) and set(ep.phase) == {0, 1, 2, 3, 4}
+        np.testing.assert_array_equal(ep.prev_action[1:], ep.action[:-1])
+        assert not ep.prev_action[0].any()
+        # The suction command in the state follows the previous action's.
+        np.testing.assert_array_equal(ep.state[1:, -1], ep.action[:-1, 6] > 0)
+    # Rotation columns are unit vectors: no quaternion sign ambiguity reaches the head.
+    np.testing.assert_allclose(np.linalg.norm(frames.state[:, 3:6], axis=1), 1.0, atol=1e-5)
+    chunks = vdata.action_chunks(frames, 8)
+    np.testing.assert_array_equal(chunks[3], frames.action[3:11])
+    last = chunks[n0 - 1]  # the first episode's last frame: one real action, then padding
+    np.testing.assert_array_equal(last[0], frames.action[n0 - 1])
+    assert not last[1:, :6].any() and np.all(last[1:, 6] == frames.action[n0 - 1, 6])
+
+
+def test_loss_falls_and_resume_matches(trained, variant):
+    history = trained["result"].history
+    assert len(history) == CFG.chunks
+    assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"]
+    assert history[-1]["val_loss"] < history[0]["val_loss"]
+    assert trained["result"].steps_per_second > 0
+    # Kill the run after chunk 2 (drop the last checkpoint) and resume: same weights as uninterrupted.
+    directory = trained["train_dir"].parent / "resumed"
+    shutil.copytree(trained["train_dir"], directory)
+    shutil.rmtree(directory / str(CFG.chunks))
+    batch = trained["batch"]
+    resumed = fit(variant, batch, batch, CFG, directory=directory, meta={"run": "test"}, resume=True)
+    assert resumed.history == history
+    for a, b in zip(jax.tree.leaves(resumed.head), jax.tree.leaves(trained["result"].head), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(CheckpointError, match="different run"):
+        fit(variant, batch, batch, CFG, directory=directory, meta={"run": "other"}, resume=True)
+
+
+def test_lora_trains_only_adapters(trained, variant, tmp_path):
+    base = trained["head"]["model"]
+    cfg = TrainConfig(steps=20, steps_per_chunk=20, batch_size=16, learning_rate=3e-3, warmup_steps=0, lora_rank=4)
+    state = init_train_state(variant, cfg, base)
+    paths = ["/".join(p) for p in traverse_util.flatten_dict(state["params"])]
+    assert paths and all(p.startswith("trunk/") for p in paths)
+    result = fit(variant, trained["batch"], None, cfg, directory=tmp_path, meta={"run": "lora"}, base=base)
+    flat_base, flat_new = traverse_util.flatten_dict(base), traverse_util.flatten_dict(result.head)
+    changed = {"/".join(p) for p in flat_base if not np.array_equal(flat_base[p], flat_new[p])}
+    assert changed and all(p.startswith("trunk/") and p.endswith("kernel") for p in changed)
+
+
+def test_policy_runs_in_the_evaluator(trained, env):
+    vision_env = wrap_env(env, trained["policy_dir"])
+    assert isinstance(vision_env, VisionEnv) and vision_env.image_size == SIZE
+    policy, params = load_policy(vision_env, trained["policy_dir"].parent)  # a run dir means its policy
+    result = Evaluator(vision_env, policy, EvalConfig(n_rollouts=2, max_steps=30)).evaluate(params)
+    assert result["n_rollouts"] == 2 and 0 <= result["pickup"]["rate"] <= 1
+    assert all(0 < n <= 30 for n in result["per_rollout"]["episode_length"])
+    assert all(np.isfinite(result["per_rollout"]["final_distance"]))
+
+
+def test_clear_errors(tmp_path, episodes, env, trained):
+    no_images = _store(tmp_path / "noimg", episodes, env, images=False)
+    with pytest.raises(ValueError, match="no camera images.*--collect.image-size"):
+        vdata.load_frames(no_images)
+    with pytest.raises(CheckpointError, match="trained on scene 'desk', not 'ground'"):
+        load_policy(VisionEnv(make("ground"), SIZE), trained["policy_dir"])
+    with pytest.raises(CheckpointError, match="holds a 'pi0' head but this run is --variant pi05"):
+        restore_policy(trained["policy_dir"], expect_variant="pi05")
+    with pytest.raises(CheckpointError, match="not a VLA policy checkpoint"):
+        read_policy_meta(trained["train_dir"])
+    with pytest.raises(ValueError, match=r"--lora-rank 1000 does not fit this head.*ranks 1\.\.32"):
+        check_lora_rank(trained["head"]["model"], 1000)
+    with pytest.raises(ValueError, match="--from CHECKPOINT"):
+        finetune_flow_head.build_variant(finetune_flow_head.Args(train=TrainConfig(lora_rank=4)))
+    args = finetune_flow_head.Args(variant="openvla", from_=trained["policy_dir"])
+    with pytest.raises(CheckpointError, match="--variant openvla"):
+        finetune_flow_head.build_variant(args)
+    # A plain env's observation has no images: the policy says how to wrap it.
+    policy = make_vla_policy(make_variant("pi0", **TINY), 4, image_sizes={"agent": SIZE, "wrist": SIZE})
+    with pytest.raises(ValueError, match=r"no 'images/agent'.*VisionEnv\(env, image_size=32"):
+        policy.apply({}, {"ee": np.zeros(7), "suction": np.zeros(2)}, {"step": 0}, None)
