@@ -38,6 +38,11 @@ def main(args: Args) -> dict:
         raise SystemExit(f"unknown policy {args.policy!r}; choose one of {sorted(POLICIES)}")
     action_space = policy_action_space(args.policy, args.checkpoint)
     env = make(args.scene, action_space=action_space, perturbation=args.perturbation)
+    if args.policy == "flow" and args.checkpoint is not None and args.checkpoint.exists():
+        from mjxbench.vla.policy import wrap_env
+
+        # Vision policies see the camera images the checkpoint was trained on.
+        env = wrap_env(env, args.checkpoint)
     policy, params = load_policy(args.policy, env, args.checkpoint)
     cfg = EvalConfig(n_rollouts=args.rollouts, seed=args.seed, max_steps=args.max_steps, chunk_size=args.chunk_size)
     t0 = time.perf_counter()

@@ -172,9 +172,10 @@ def main(args: Args) -> dict:
         "trainer": "finetune_flow_head",
         "scene": args.scene,
         "variant": variant.name,
-        "head": dataclasses.asdict(variant.config),
-        "train": dataclasses.asdict(args.train),
-        "data": dataclasses.asdict(args.data),
+        # Flat keys, so a refused resume names the very setting that changed.
+        **{f"head.{k}": v for k, v in dataclasses.asdict(variant.config).items()},
+        **{f"train.{k}": v for k, v in dataclasses.asdict(args.train).items()},
+        **{f"data.{k}": v for k, v in dataclasses.asdict(args.data).items()},
         "demos": demos,
         "from": None if args.from_ is None else str(args.from_),
     }
