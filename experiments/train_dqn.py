@@ -34,6 +34,7 @@ from mjxbench.agents.mlp_bc import overfit_signal
 from mjxbench.agents.networks import demo_steps, load_demos
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.eval.report import format_rate
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -157,11 +158,10 @@ def main(args: Args) -> dict:
         **provenance(args),
     )
     path = write_result_json(args.out / "result.json", result)
-    pct = lambda block: f"{100 * block['rate']:.0f}% [{100 * block['ci'][0]:.0f}, {100 * block['ci'][1]:.0f}]"  # noqa: E731
     print(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):")
-    print(f"  pickup {pct(result['pickup'])}  place {pct(result['place'])}  align {pct(result['align'])}  "
-          f"(random policy: pickup {pct(random_result['pickup'])})")
-    print(f"  fixed placement: pickup {pct(fixed['pickup'])}  place {pct(fixed['place'])}  align {pct(fixed['align'])}")
+    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}  "
+          f"(random policy: pickup {format_rate(random_result['pickup'])})")
+    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
     print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
           f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
           f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")

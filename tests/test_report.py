@@ -329,3 +329,10 @@ def test_write_result_json_failure_keeps_old_file_and_leaves_no_temp(tmp_path):
     with pytest.raises(OSError):
         write_result_json(tmp_path / "taken", {"ok": True})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json", "taken"]
+
+
+def test_format_rate_is_percent_with_interval():
+    from mjxbench.eval.report import format_rate
+
+    assert format_rate({"rate": 0.72, "ci": [0.583, 0.826]}) == "72% [58, 83]"
+    assert format_rate({"rate": 0.0, "ci": [0.0, 0.0714]}) == "0% [0, 7]"

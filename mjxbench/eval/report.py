@@ -371,3 +371,9 @@ def format_result_row(result: Mapping[str, Any]) -> str:
         f"{result['peak_force']:.1f} N (mean), tolerances {_fmt_tolerances(result['tolerances'])}"
     )
     return "\n".join(lines)
+
+
+def format_rate(block: Mapping[str, Any]) -> str:
+    """'72% [58, 82]' from an evaluator stage block {"rate", "ci"}."""
+    lo, hi = block["ci"]
+    return f"{100 * block['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
