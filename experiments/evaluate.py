@@ -1,7 +1,12 @@
-"""Evaluate a policy on a scene under the paper's protocol (50 perturbed rollouts by default).
+"""Evaluate a policy on a scene under the paper's protocol (50 perturbed test placements by default).
 
-    python experiments/evaluate.py --scene desk --policy expert [--rollouts 50] [--seed 0] \
-        [--checkpoint PATH] [--out results/desk_expert.json] [--video results/desk_expert.mp4]
+    python experiments/evaluate.py --policy expert [--scene desk] [--rollouts 50] [--seed 0]
+    python experiments/evaluate.py --policy runs/dqn/artifact          # any trained policy artifact
+    python experiments/evaluate.py --policy dqn --checkpoint runs/dqn    # a run (or checkpoint) by family
+        [--out results/desk_dqn.json] [--video results/desk_dqn.mp4]
+
+Placements come from the "test" stream (mjxbench.envs.placements), never one a demonstration
+or a model selection used; the result JSON records it.
 """
 
 import dataclasses
@@ -13,18 +18,19 @@ import tyro
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
-from mjxbench.eval.loading import POLICIES, load_policy, policy_action_space
+from mjxbench.eval.loading import BUILTIN, artifact_path
 from mjxbench.eval.report import format_result_row
+from mjxbench.policies import artifact
 from mjxbench.provenance import provenance, write_result_json
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    scene: str = "desk"
-    policy: str = "expert"
+    scene: str | None = None  # default: the artifact's scene, or desk for a built-in policy
+    policy: str = "expert"  # expert | random | noop | mlp | dqn | hrl | flow (with --checkpoint) | artifact path
     checkpoint: Path | None = None
     rollouts: int = 50
-    seed: int = 0
+    seed: int = 0  # of the test placement stream
     perturbation: str = "paper"
     max_steps: int | None = None
     chunk_size: int | None = None
@@ -34,23 +40,24 @@ class Args:
 
 
 def main(args: Args) -> dict:
-    if args.policy not in POLICIES:
-        raise SystemExit(f"unknown policy {args.policy!r}; choose one of {sorted(POLICIES)}")
-    action_space = policy_action_space(args.policy, args.checkpoint)
-    env = make(args.scene, action_space=action_space, perturbation=args.perturbation)
-    if args.policy == "flow" and args.checkpoint is not None and args.checkpoint.exists():
-        from mjxbench.vla.policy import wrap_env
-
-        # Vision policies see the camera images the checkpoint was trained on.
-        env = wrap_env(env, args.checkpoint)
-    policy, params = load_policy(args.policy, env, args.checkpoint)
+    with artifact_path(args.policy, args.checkpoint) as path:
+        if path is None:
+            env = make(args.scene or "desk", action_space="ee_delta", perturbation=args.perturbation)
+            policy, params, spec = BUILTIN[args.policy](env), None, None
+        else:
+            spec = artifact.read_spec(path)
+            env = make(args.scene or spec.scene, action_space=spec.action_space, perturbation=args.perturbation)
+            env = artifact.env_for(path, env)  # e.g. the cameras a vision policy was trained on
+            policy, params = artifact.load(path, env)
     cfg = EvalConfig(n_rollouts=args.rollouts, seed=args.seed, max_steps=args.max_steps, chunk_size=args.chunk_size)
     t0 = time.perf_counter()
     evaluator = Evaluator(env, policy, cfg)
     result = evaluator.evaluate(params)
     result.update(
-        policy=args.policy,
+        policy=args.policy if spec is None else spec.family,
         checkpoint=str(args.checkpoint) if args.checkpoint else None,
+        artifact=None if spec is None else {"path": str(spec.path), "family": spec.family, "command": spec.command,
+                                            "git_rev": spec.provenance.get("git_rev"), "sha256": spec.params["sha256"]},
         wall_seconds=time.perf_counter() - t0,
         compile_seconds=evaluator.compile_seconds,
         **provenance(args),

@@ -39,7 +39,9 @@ from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
-from mjxbench.vla.policy import POLICY_DIR, VisionEnv, make_vla_policy, restore_policy, save_policy, vla_params
+from mjxbench.policies.artifact import ARTIFACT_DIR
+from mjxbench.vla.policy import (POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy,
+                                 vla_params)
 from mjxbench.vla.train import TrainConfig, check_lora_rank, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
 
@@ -79,7 +81,7 @@ class Args:
     perturbation: str = "paper"
     replan_every: int = 5  # execute this many actions of each chunk (openpi LIBERO: 5; openvla: 1)
     eval_rollouts: int = 10  # perturbed rollouts (the paper's protocol: 50)
-    eval_seed: int = 1000  # distinct from the collection seeds, so test placements are new
+    eval_seed: int = 0  # of the test placement stream, disjoint from the demonstrations' by construction
     eval_max_steps: int | None = None  # None: twice the longest demonstration used (desk ~140, ground ~240)
     latency_calls: int = 10
     head: Head = Head()
@@ -179,19 +181,16 @@ def main(args: Args) -> dict:
         "demos": demos,
         "from": None if args.from_ is None else str(args.from_),
     }
-    try:
-        trained = fit(
-            variant,
-            train_batch,
-            val_batch,
-            args.train,
-            directory=args.out / "checkpoints",
-            meta=run_meta,
-            resume=args.resume,
-            base=base,
-        )
-    except KeyboardInterrupt:
-        sys.exit(130)
+    trained = fit(
+        variant,
+        train_batch,
+        val_batch,
+        args.train,
+        directory=args.out / "checkpoints",
+        meta=run_meta,
+        resume=args.resume,
+        base=base,
+    )
     head = make_policy_params(variant, trained.head, state_norm, action_norm)
     policy_meta = {
         "scene": args.scene,
@@ -207,6 +206,7 @@ def main(args: Args) -> dict:
         else {"from": str(args.from_), "from_scene": base_meta["scene"], "lora_rank": args.train.lora_rank},
     }
     save_policy(args.out / POLICY_DIR, args.train.steps, variant, head, policy_meta)
+    artifact_path = export_artifact(args.out / POLICY_DIR, args.out / ARTIFACT_DIR)
     panels = {"loss": ["train_loss", "val_loss"]}
     if variant.config.num_phases:
         panels["flow / phase"] = ["train_flow_mse", "train_phase_ce", "val_phase_acc"]
@@ -242,6 +242,7 @@ def main(args: Args) -> dict:
         n_demos=n_demos,
         demos=demos,
         checkpoint=str(args.out / POLICY_DIR),
+        artifact=str(artifact_path),
         final_train_loss=last["train_loss"],
         final_val_loss=last.get("val_loss"),
         history=trained.history,
@@ -268,8 +269,9 @@ def main(args: Args) -> dict:
         f"(non-replanning step {latency['execute_ms']:.1f} ms)"
     )
     print(f"  total {result['wall_seconds']:.0f}s; wrote {path}, {args.out / 'loss.png'}, {args.out / POLICY_DIR}")
+    print(f"  policy artifact: {artifact_path}  (python experiments/evaluate.py --policy {artifact_path})")
     return result
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    ckpt.run_cli(main, tyro.cli(Args))

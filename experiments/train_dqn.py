@@ -8,9 +8,10 @@ Without --demos it collects --n-demos scripted-expert demonstrations in the join
 space (the actions the agent learns). Then: offline DQN on the demonstrations, online
 epsilon-greedy DQN in --dqn.num-envs vectorised MJX envs, seeds x --dqn.alphas runs vmapped; the
 alpha whose greedy actions agree best with the held-out demonstrations is kept and its seeds are
-evaluated with the batched evaluator (perturbed placements and the fixed one). Writes
-<out>/result.json, <out>/curves.png and orbax checkpoints in <out>/checkpoints (every
---checkpoint-every chunks and on Ctrl-C).
+evaluated with the batched evaluator on test placements (perturbed and the fixed one). Writes
+<out>/result.json, <out>/curves.png, the policy artifact <out>/artifact (the first seed of the
+chosen alpha; `python experiments/evaluate.py --policy <out>/artifact`) and orbax checkpoints in
+<out>/checkpoints (every --checkpoint-every chunks, and on Ctrl-C or SIGTERM).
 """
 
 from __future__ import annotations
@@ -25,16 +26,21 @@ import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mjxbench.agents import checkpoint as ckpt
-from mjxbench.agents.dqn import DQNConfig, make_trainer, q_policy, run_keys, select_alpha
+from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, q_policy, run_keys, select_alpha
 from mjxbench.agents.hrl import HRLConfig, make_hrl
+from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
 from mjxbench.agents.networks import demo_steps, load_demos
 from mjxbench.envs import make
+from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
+from mjxbench.policies import artifact
+from mjxbench.policies.export import recipe
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -52,13 +58,13 @@ class Args:
     episode_steps: int = 150  # online and evaluation episode length (the expert aligns in ~80)
     eval_rollouts: int = 16  # per seed, perturbed placements (the paper's protocol: 50)
     fixed_rollouts: int = 1  # at the fixed placement; a greedy policy there is deterministic
-    eval_seed: int = 1000  # evaluation placements, disjoint from the demonstrations' (demo_seed)
+    eval_seed: int = 0  # seed of the test placement stream (disjoint from the demonstrations' by construction)
     checkpoint_every: int = 5  # chunks
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
 
 
-def run_meta(args: Args, demo_info: dict, trainer) -> dict:
+def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
     """What a checkpoint must match to be resumed by this run."""
     config = dataclasses.asdict(args)
     for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every"):
@@ -70,6 +76,7 @@ def run_meta(args: Args, demo_info: dict, trainer) -> dict:
         "demos": demo_info,
         "network": {"hidden": list(args.dqn.hidden), "dueling": args.dqn.dueling, "num_actions": trainer.net.num_actions,
                     "heads": trainer.encoder.heads, "input_size": trainer.encoder.size},
+        "artifact": recipe(args.agent, artifact_cfg, args.scene, {"metric": "val_accuracy", "groups": len(args.dqn.alphas)}),
     }
 
 
@@ -89,10 +96,12 @@ def main(args: Args) -> dict:
     if args.agent == "hrl":
         agent = make_hrl(env, args.hrl, args.dqn, train, val, seed=args.demo_seed)
         trainer, hrl_curves = agent.trainer, agent.subgoal_history
+        artifact_cfg = hrl_artifact_config(agent, args.dqn, args.hrl)
         print(f"subgoal network: phase accuracy {hrl_curves['val_phase_accuracy'][-1]:.3f}, subgoal position error "
               f"{hrl_curves['val_subgoal_pos_error'][-1]:.4f} m (validation)")
     else:
         trainer = make_trainer(env, args.dqn, train, val)
+        artifact_cfg = artifact_config(trainer, args.dqn)
 
     seeds = list(range(args.seeds))
     keys, alphas = run_keys(args.dqn, seeds)
@@ -109,14 +118,13 @@ def main(args: Args) -> dict:
             shown["pickup"] = np.nanmean(row["online_pickup"]) if row["episodes"] and np.any(row["episodes"]) else float("nan")
         return {k: f"{v:.3g}" for k, v in shown.items()}
 
-    meta = run_meta(args, demo_info, trainer)
+    meta = run_meta(args, demo_info, trainer, artifact_cfg)
     t_train = time.perf_counter()
-    try:
-        state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
-                                            resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                            desc=f"{args.agent} {args.scene}")
-    except KeyboardInterrupt:
-        sys.exit(130)
+    # The deployed QParams' fields beside the weights, so any checkpoint exports to an artifact.
+    constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
+    state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
+                                        resume=args.resume, every=args.checkpoint_every, postfix=postfix,
+                                        desc=f"{args.agent} {args.scene}", constants=constants)
     train_seconds = time.perf_counter() - t_train
 
     choice = select_alpha(args.dqn, history[-1]["val_accuracy"], len(seeds))
@@ -140,8 +148,14 @@ def main(args: Args) -> dict:
     fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
 
+    policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family=args.agent, params=per_run[0], config=artifact_cfg,
+                                env=env, seed=int(runs[0] % len(seeds)),
+                                extra={"trainer": "train_dqn", "run": runs[0], "alpha": choice["alpha"],
+                                       "test": {"stream": stream("test", args.eval_seed), "n_rollouts": args.eval_rollouts,
+                                                **result["per_seed"][0]}})
     result.update(
         policy=args.agent.upper(),
+        artifact=str(policy_path),
         n_demos=demo_info["count"],
         pickup_fixed=fixed["pickup"],
         fixed=fixed,
@@ -166,8 +180,9 @@ def main(args: Args) -> dict:
           f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
           f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
     print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
+    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
     return result
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    ckpt.run_cli(main, tyro.cli(Args))

@@ -10,15 +10,15 @@ Without --demos it collects --n-demos scripted-expert demonstrations, driven in
 joint_delta gives exactly train_dqn.py's dataset. The demonstrated joint motion is smoothed
 (25-sample moving average, twice, within suction phases), split by episode into training and
 validation, and regressed by a 3-layer ReLU MLP (seeds vmapped); the policy executes its joint
-motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png and orbax checkpoints in
-<out>/checkpoints.
+motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png, the policy
+artifact <out>/artifact (seed 0; `python experiments/evaluate.py --policy <out>/artifact`) and orbax
+checkpoints in <out>/checkpoints (also on Ctrl-C or SIGTERM).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import pathlib
-import sys
 import time
 from typing import Literal
 
@@ -29,11 +29,14 @@ import jax
 import numpy as np
 
 from mjxbench.agents import checkpoint as ckpt
-from mjxbench.agents.mlp_bc import BCConfig, bc_policy, make_bc, overfit_signal, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, artifact_config, bc_policy, make_bc, overfit_signal, seed_keys
 from mjxbench.agents.networks import demo_steps, load_demos
 from mjxbench.envs import make
+from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
+from mjxbench.policies import artifact
+from mjxbench.policies.export import recipe
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -51,7 +54,7 @@ class Args:
     episode_steps: int = 150
     eval_rollouts: int = 16  # per seed, perturbed placements (the paper's protocol: 50)
     fixed_rollouts: int = 1  # at the fixed placement; the MLP policy there is deterministic
-    eval_seed: int = 1000
+    eval_seed: int = 0  # seed of the test placement stream (disjoint from the demonstrations' by construction)
     checkpoint_every: int = 5
     bc: BCConfig = BCConfig()
 
@@ -77,18 +80,18 @@ def main(args: Args) -> dict:
                    if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every")},
         "demos": demo_info,
         "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
+        "artifact": recipe("mlp", artifact_config(problem, args.bc.hidden), args.scene),
     }
 
     def postfix(stage, row):
         return {"loss": f"{np.mean(row['train_loss']):.3g}", "val": f"{np.mean(row['val_loss']):.3g}"}
 
     t_train = time.perf_counter()
-    try:
-        state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
-                                            meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                            desc=f"mlp {args.scene}")
-    except KeyboardInterrupt:
-        sys.exit(130)
+    # The deployed BCParams' fields beside the weights, so any checkpoint exports to an artifact.
+    constants = {"obs_norm": problem.obs_norm, "dq_norm": problem.dq_norm}
+    state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
+                                        meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
+                                        desc=f"mlp {args.scene}", constants=constants)
     train_seconds = time.perf_counter() - t_train
     curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
     overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
@@ -103,8 +106,14 @@ def main(args: Args) -> dict:
     result = ckpt.evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
     fixed_env = make(args.scene, action_space="ee_delta", perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
+                                config=artifact_config(problem, args.bc.hidden), env=env, seed=0,
+                                extra={"trainer": "train_mlp", "run": 0,
+                                       "test": {"stream": stream("test", args.eval_seed), "n_rollouts": args.eval_rollouts,
+                                                **result["per_seed"][0]}})
     result.update(
         policy="MLP",
+        artifact=str(policy_path),
         n_demos=demo_info["count"],
         pickup_fixed=fixed["pickup"],
         fixed=fixed,
@@ -125,8 +134,9 @@ def main(args: Args) -> dict:
           f"{'yes' if overfit['overfit'] else 'no'} (loss train {overfit['final_train_loss']:.3g}, "
           f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
     print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
+    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
     return result
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    ckpt.run_cli(main, tyro.cli(Args))

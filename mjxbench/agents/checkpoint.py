@@ -23,8 +23,12 @@ seed with a shared (compiled-once) Evaluator.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
+import signal
+import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -144,6 +148,24 @@ def restore(path, like, expect_meta: Mapping[str, Any] | None = None, step: int 
     return jax.tree_util.tree_unflatten(treedef, [a if r is None else r for a, r in zip(leaves, restored, strict=True)]), meta, step
 
 
+def restore_raw(path, step: int | None = None) -> tuple[Any, dict, int]:
+    """(stored tree as nested dicts/lists of arrays, meta, step) without a template of the state.
+
+    For readers that need a part of a checkpoint (e.g. an exporter taking the network weights)
+    and cannot build the whole training state; NamedTuple fields come back as dict keys.
+    """
+    path = pathlib.Path(path)
+    meta, step = read_meta(path, step)
+    try:
+        with _manager(path, create=False) as mngr:
+            tree = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {path / str(step)} could not be read ({type(e).__name__}: {e}); it is "
+                              "corrupt or incomplete: delete that step directory to fall back to the previous one") from e
+    meta.pop(_TREE_KEY)
+    return tree, meta, step
+
+
 def _without_empty(tree):
     """Zero-size leaves (e.g. MJX's empty actuator-activation array) as None: orbax cannot store them."""
     return jax.tree_util.tree_map(lambda x: None if np.size(x) == 0 else x, tree)
@@ -180,6 +202,49 @@ def _short(value, limit: int = 160) -> str:
 Stage = tuple[str, Callable[[Any], tuple[Any, dict]], int]  # (name, jitted chunk fn, number of chunks)
 
 
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C or SIGTERM after its checkpoint was saved (the message is printed)."""
+
+
+class _Signals:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt, except inside `deferred()`.
+
+    A signal arriving while a checkpoint is written is held until the write is complete, so a
+    second Ctrl-C (or a scheduler's SIGTERM right after a SIGINT) cannot leave half a save
+    behind or a traceback. Installed only in the main thread (Python delivers signals there).
+    """
+
+    def __init__(self):
+        self.depth, self.pending, self.previous = 0, None, {}
+
+    def _handler(self, signum, frame):
+        if self.depth:
+            self.pending = signum
+        else:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    @contextlib.contextmanager
+    def deferred(self, reraise: bool = True):
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
+        if reraise and self.pending is not None and not self.depth:
+            signum, self.pending = self.pending, None
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def run_resumable(
     stages: Sequence[Stage],
     state,
@@ -191,6 +256,7 @@ def run_resumable(
     postfix: Callable[[str, dict], dict] | None = None,
     desc: str = "train",
     max_to_keep: int = 3,
+    constants=None,
 ):
     """Run `stages` in order from `state`; -> (final state, history: list of per-chunk metric dicts).
 
@@ -198,14 +264,22 @@ def run_resumable(
     axis such as seeds) are kept in the history, which travels in the checkpoint's meta
     so the curves of a resumed run equal those of an uninterrupted one. `meta` identifies the run
     (config, scene, shapes): resuming from a checkpoint whose meta differs raises CheckpointError.
+    `constants` (a pytree the chunks do not change, e.g. the normalisers a deployed policy needs)
+    is stored in every checkpoint beside the state, so a checkpoint can be exported to a policy
+    artifact on its own (`mjxbench.policies.export`).
+
+    Ctrl-C or SIGTERM at any moment saves the current state (unless the latest checkpoint
+    already holds it), prints one line and raises `Interrupted`.
     """
     if every < 1:
         raise ValueError(f"checkpoint every={every} chunks must be >= 1")
     directory = pathlib.Path(directory)
     total = sum(n for _, _, n in stages)
     done, history = 0, []
+    stored_tree = (lambda s: s) if constants is None else (lambda s: {"state": s, "constants": constants})
     if resume:
-        state, stored, done = restore(directory, like=state, expect_meta=meta)
+        restored, stored, done = restore(directory, like=stored_tree(state), expect_meta=meta)
+        state = restored if constants is None else restored["state"]
         history = list(stored["history"])
         if len(history) != done:
             raise CheckpointError(f"checkpoint {directory / str(done)} is inconsistent: {len(history)} history rows")
@@ -216,35 +290,60 @@ def run_resumable(
         )
 
     def checkpoint(state, done):
-        save(directory, done, state, {**meta, "history": history, "total_chunks": total}, max_to_keep=max_to_keep)
+        with guard.deferred(reraise=False):
+            if latest_step(directory) != done:  # a periodic save of this very step may exist already
+                save(directory, done, stored_tree(state), {**meta, "history": history, "total_chunks": total},
+                     max_to_keep=max_to_keep)
 
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=done, desc=desc, unit="chunk", dynamic_ncols=True)
-    try:
-        offset = 0
-        for name, fn, n in stages:
-            for _ in range(max(0, done - offset), n):
-                new_state, metrics = fn(state)
-                # JSON-normalised now (NaN -> None), so a resumed history equals an uninterrupted one
-                row = to_json_safe({"stage": name, **jax.device_get(metrics)}, "chunk metrics")
-                state = new_state
-                history.append(row)
-                done += 1
-                bar.update(1)
-                if postfix is not None:
-                    bar.set_postfix(postfix(name, row), refresh=False)
-                if done % every == 0 or done == total:
-                    checkpoint(state, done)
-            offset += n
-    except KeyboardInterrupt:
-        bar.close()
-        checkpoint(state, done)
-        print(f"\ninterrupted after {done}/{total} chunks; checkpoint saved in {directory}. "
-              "Rerun the same command with --resume to continue.")
-        raise
+    with _Signals() as guard:
+        try:
+            offset = 0
+            for name, fn, n in stages:
+                for _ in range(max(0, done - offset), n):
+                    new_state, metrics = fn(state)
+                    # JSON-normalised now (NaN -> None), so a resumed history equals an uninterrupted one
+                    row = to_json_safe({"stage": name, **jax.device_get(metrics)}, "chunk metrics")
+                    with guard.deferred():  # state, history and counter advance together
+                        state = new_state
+                        history.append(row)
+                        done += 1
+                    bar.update(1)
+                    if postfix is not None:
+                        bar.set_postfix(postfix(name, row), refresh=False)
+                    if done % every == 0 or done == total:
+                        checkpoint(state, done)
+                        if guard.pending is not None:
+                            raise KeyboardInterrupt(signal.Signals(guard.pending).name)
+                offset += n
+        except KeyboardInterrupt as e:
+            bar.close()
+            checkpoint(state, done)
+            print(f"\n{e or 'interrupted'}: stopped after {done}/{total} chunks; checkpoint saved in {directory}. "
+                  "Rerun the same command with --resume to continue.", file=sys.stderr)
+            raise Interrupted(str(e)) from None
     bar.close()
     return state, history
+
+
+def run_cli(main: Callable[[Any], Any], args) -> Any:
+    """Run a training CLI's `main(args)`: Ctrl-C or SIGTERM anywhere ends it with one line and exit 130.
+
+    Inside `run_resumable` the interrupt saves a checkpoint and says so; before training starts
+    (collecting demonstrations, compiling) or after it (evaluating) there is nothing to lose:
+    a rerun with --resume continues from the last checkpoint, or starts when there is none.
+    """
+    with _Signals():
+        try:
+            return main(args)
+        except Interrupted:
+            sys.exit(130)
+        except KeyboardInterrupt as e:
+            print(f"\n{e or 'interrupted'}: stopped outside the training loop; rerun the same command "
+                  "(with --resume once a checkpoint exists) to continue.", file=sys.stderr)
+            sys.exit(130)
 
 
 def plot_history(history: Sequence[Mapping[str, Any]], path, panels: Mapping[str, Sequence[str]], title: str = ""):

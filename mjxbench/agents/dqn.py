@@ -46,6 +46,7 @@ from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_featur
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.policies import Policy, stateless
+from mjxbench.policies.artifact import Family, register_family
 
 
 @dataclasses.dataclass(frozen=True)
@@ -479,3 +480,39 @@ def select_alpha(config: DQNConfig, final_val_accuracy, n_seeds: int) -> dict:
         "runs": list(range(best * n_seeds, (best + 1) * n_seeds)),
         "val_accuracy": {str(a): acc[i].tolist() for i, a in enumerate(config.alphas)},
     }
+
+
+# -- the artifact family ---------------------------------------------------------------------------
+def artifact_config(trainer: Trainer, config: DQNConfig) -> dict:
+    """What the dqn / hrl families need to rebuild `trainer`'s Q-network (hrl adds its subgoal net)."""
+    features = getattr(trainer.consts, "obs_norm", trainer.consts).mean.shape[0]
+    return {"hidden": list(config.hidden), "dueling": bool(config.dueling), "num_actions": int(trainer.net.num_actions),
+            "features": int(features)}
+
+
+def q_network(config, env) -> QNetwork:
+    if int(config["num_actions"]) != env.num_actions:
+        raise ValueError(f"the Q-network has {config['num_actions']} actions, the env's joint_delta space "
+                         f"{env.num_actions}: evaluate it with the arm it was trained on")
+    return QNetwork(env.num_actions, tuple(config["hidden"]), bool(config["dueling"]))
+
+
+def q_params_like(net: QNetwork, encoder: Encoder, consts_like) -> QParams:
+    """Template (ShapeDtypeStructs) of a deployed agent's QParams."""
+    def init(key):
+        return jax.vmap(net.init)(jax.random.split(key, encoder.heads), jnp.zeros((encoder.heads, 1, encoder.size)))
+
+    return QParams(jax.eval_shape(init, jax.random.PRNGKey(0)), consts_like, jax.ShapeDtypeStruct((), jnp.float32))
+
+
+def normalizer_like(size: int) -> Normalizer:
+    vec = jax.ShapeDtypeStruct((int(size),), jnp.float32)
+    return Normalizer(vec, vec)
+
+
+def _build_artifact(config, env):
+    net, encoder = q_network(config, env), flat_encoder(int(config["features"]))
+    return q_policy(env, net, encoder), q_params_like(net, encoder, normalizer_like(config["features"]))
+
+
+register_family(Family("dqn", ctl.JOINT_DELTA, _build_artifact, trainer="experiments/train_dqn.py"))

@@ -23,10 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjxbench.agents.dqn import DQNConfig, Encoder, Trainer, make_trainer
+from mjxbench.agents.dqn import DQNConfig, Encoder, Trainer, make_trainer, normalizer_like, q_network, q_params_like, q_policy
+from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
 from mjxbench.agents.mlp_bc import FitConfig, fit_seeds, make_fit
 from mjxbench.agents.networks import MLP, DemoSteps, Normalizer
+from mjxbench.envs.controllers import JOINT_DELTA
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
+from mjxbench.policies.artifact import Family, register_family
 
 PICKUP, INSTALL = 0, 1
 PHASES = ("pickup", "installation")
@@ -125,3 +128,19 @@ def make_hrl(env, config: HRLConfig, dqn_config: DQNConfig, train: DemoSteps, va
                            heads=lambda s: (s.phase, s.next_phase))
     curves = {k: np.asarray(v)[:, 0] for k, v in jax.device_get(history).items()}
     return HRLAgent(trainer, curves)
+
+
+# -- the artifact family ---------------------------------------------------------------------------
+def artifact_config(agent: HRLAgent, dqn_config: DQNConfig, config: HRLConfig) -> dict:
+    return {**dqn_artifact_config(agent.trainer, dqn_config), "subgoal_hidden": list(config.subgoal_hidden)}
+
+
+def _build_artifact(config, env):
+    hrl_config = HRLConfig(subgoal_hidden=tuple(config["subgoal_hidden"]))
+    net, encoder, f = q_network(config, env), hrl_encoder(env, hrl_config), int(config["features"])
+    subgoal = jax.eval_shape(subgoal_model(hrl_config).init, jax.random.PRNGKey(0), jnp.zeros((1, f)))
+    consts = HRLConsts(normalizer_like(f), subgoal, normalizer_like(14))
+    return q_policy(env, net, encoder), q_params_like(net, encoder, consts)
+
+
+register_family(Family("hrl", JOINT_DELTA, _build_artifact, trainer="experiments/train_dqn.py --agent hrl"))

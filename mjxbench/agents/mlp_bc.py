@@ -33,6 +33,7 @@ from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.policies import Policy, stateless
+from mjxbench.policies.artifact import Family, register_family
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,3 +242,21 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
         return jax.lax.scan(lambda s, _: step(s, train, val), state, None, length=fitter.chunks)
 
     return jax.jit(run)(seed_keys(seeds))
+
+
+# -- the artifact family ---------------------------------------------------------------------------
+def artifact_config(problem: BCProblem, hidden) -> dict:
+    """What `_build_artifact` needs to rebuild the network of `problem`."""
+    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints)}
+
+
+def _build_artifact(config, env):
+    n, f = int(config["n_joints"]), int(config["inputs"])
+    model = MLP(tuple(config["hidden"]), n + 1)
+    vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
+    like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
+                    Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
+    return bc_policy(env, model), like
+
+
+register_family(Family("mlp", ctl.EE_DELTA, _build_artifact, trainer="experiments/train_mlp.py"))

@@ -1,7 +1,8 @@
 """Batched demonstration collection: expert rollouts in MJX, recorded into canonical episodes.
 
-Rollout i of a collection uses the key `fold_in(PRNGKey(seed), i)` (the evaluator's), so a
-collection is reproducible and resumable by index. Each episode holds the actions in both action
+Rollout i of a collection uses the placement key ("demonstration", seed, i) (see
+mjxbench.envs.placements: never one of the evaluator's test placements), so a collection is
+reproducible and resumable by index. Each episode holds the actions in both action
 spaces: the one the policy used, and the other derived from the recorded motion (joint_delta:
 the largest joint move quantised to +/-step, suction changes first; ee_delta: the cup's pose
 change scaled back to [-1, 1]).
@@ -19,6 +20,7 @@ import numpy as np
 from mjxbench.demos.dataset import Episode
 from mjxbench.demos.expert import make_expert
 from mjxbench.envs import controllers as ctl
+from mjxbench.envs.placements import check_purpose, stream
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
 
@@ -31,8 +33,10 @@ class CollectConfig:
     image_size: int | None = None  # render agent-view and wrist RGB at this square size; None: no images
     wrist_size: int | None = None  # defaults to image_size
     require: str | None = "align"  # keep only episodes reaching this stage (None keeps all)
+    purpose: str = "demonstration"  # placement stream (mjxbench.envs.placements)
 
     def __post_init__(self):
+        check_purpose(self.purpose)
         if self.batch_size < 1:
             raise ValueError(f"batch_size={self.batch_size} must be >= 1.")
         if self.require not in (None, "pickup", "place", "align"):
@@ -88,7 +92,7 @@ class Collector:
     def batch(self, start: int) -> list[tuple[int, Episode | None]]:
         """Rollouts start .. start+batch_size-1 as (index, episode or None when it failed `require`)."""
         idx = np.arange(start, start + self.config.batch_size)
-        outcome, traj = jax.device_get(self._run(self.params, rollout_keys(self.config.seed, idx)))
+        outcome, traj = jax.device_get(self._run(self.params, rollout_keys(self.config.seed, idx, self.config.purpose)))
         return [(int(i), self._episode(b, int(i), outcome, traj)) for b, i in enumerate(idx)]
 
     def _episode(self, b: int, index: int, outcome, traj) -> Episode | None:
@@ -154,6 +158,7 @@ def scene_config(env, cfg: CollectConfig) -> dict:
         "ctrl_dt": env.task.ctrl_dt,
         "max_steps": int(cfg.max_steps or env.episode_steps),
         "seed": cfg.seed,
+        "stream": stream(cfg.purpose, cfg.seed),
         "image_size": cfg.image_size,
         "perturbation": dataclasses.asdict(env.perturbation),
         "tolerances": dataclasses.asdict(env.task.tolerances),

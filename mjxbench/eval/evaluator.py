@@ -1,8 +1,9 @@
 """Batched evaluation: all rollouts as one jitted program (vmap over seeds, scan over time).
 
-Rollout i's initial state and noise come from `fold_in(PRNGKey(seed), i)` alone: never from how
-other rollouts went, never shared between indices, and the same whether the batch runs whole, in
-chunks, or sharded across devices.
+Rollout i's initial state and noise come from its placement key (purpose, seed, i) alone
+(`mjxbench.envs.placements`; evaluations use the "test" stream): never from how other rollouts
+went, never shared between indices or with another purpose's placements, and the same whether
+the batch runs whole, in chunks, or sharded across devices.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from mjxbench.envs.placements import check_purpose, placement_keys, stream
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import Policy
 
@@ -29,8 +31,10 @@ class EvalConfig:
     max_steps: int | None = None  # defaults to the env's episode length
     chunk_size: int | None = None  # rollouts per program run (memory); None runs all at once
     devices: int | None = None  # shard each chunk over this many devices; None: all local devices
+    purpose: str = "test"  # placement stream: "test" for every reported number, "validation" for model selection
 
     def __post_init__(self):
+        check_purpose(self.purpose)
         if self.n_rollouts < 1:
             raise ValueError(f"n_rollouts={self.n_rollouts} must be >= 1.")
         if self.chunk_size is not None and self.chunk_size < 1:
@@ -39,9 +43,8 @@ class EvalConfig:
             raise ValueError(f"max_steps={self.max_steps} must be >= 1.")
 
 
-def rollout_keys(seed: int, indices: np.ndarray) -> jax.Array:
-    base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
+def rollout_keys(seed: int, indices: np.ndarray, purpose: str = "test") -> jax.Array:
+    return placement_keys(purpose, seed, indices)
 
 
 def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None):
@@ -117,7 +120,7 @@ class Evaluator:
         parts = []
         for start in range(0, n, self.chunk):
             idx = np.arange(start, start + self.chunk)
-            keys = rollout_keys(self.config.seed, idx)
+            keys = rollout_keys(self.config.seed, idx, self.config.purpose)
             t0 = time.perf_counter()
             out = jax.device_get(self._run(params, keys))
             if self.compile_seconds is None:
@@ -133,6 +136,7 @@ class Evaluator:
             "action_space": self.env.action_space,
             "n_rollouts": self.config.n_rollouts,
             "seed": self.config.seed,
+            "stream": stream(self.config.purpose, self.config.seed),
             "max_steps": self.max_steps,
             **{stage: rate_with_ci(out[stage]) for stage in STAGES},
             "episode_length": float(np.mean(out["episode_length"])),

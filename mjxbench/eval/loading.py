@@ -1,49 +1,70 @@
-"""Policies by name for the evaluator CLI: built-in ones, and trained ones from checkpoints.
+"""Policies for the evaluator CLI: built-in ones by name, trained ones as policy artifacts.
 
-Each learned family exposes `load_policy(env, checkpoint) -> (Policy, params)` in its own module
-(and refuses a checkpoint of another scene, action space or network shape there).
+`--policy PATH` is an artifact (mjxbench.policies.artifact) or a run directory holding one;
+`--policy NAME --checkpoint PATH` names a learned family and a run, an artifact or a training
+checkpoint: a checkpoint without an artifact is exported to a temporary one first, so every
+trained policy goes through the one loader, `mjxbench.policies.load`.
 """
 
 from __future__ import annotations
 
-import importlib
-from pathlib import Path
+import contextlib
+import pathlib
+import tempfile
+from collections.abc import Iterator
 
 from mjxbench.demos.expert import make_expert
-from mjxbench.policies import noop_policy, random_policy
+from mjxbench.policies import artifact
+from mjxbench.policies.core import noop_policy, random_policy
 
 BUILTIN = {"expert": make_expert, "random": random_policy, "noop": noop_policy}
-# policy name -> (module with load_policy, action space it acts in, how to train one)
+# learned policy name -> (artifact families it accepts, how to train one)
 LEARNED = {
-    "mlp": ("mjxbench.agents.mlp_bc", "joint_delta", "experiments/train_mlp.py"),
-    "dqn": ("mjxbench.agents.dqn", "joint_delta", "experiments/train_dqn.py"),
-    "hrl": ("mjxbench.agents.hrl", "joint_delta", "experiments/train_dqn.py --agent hrl"),
-    "flow": ("mjxbench.vla.policy", "ee_delta", "experiments/finetune_flow_head.py"),
+    "mlp": (("mlp",), "experiments/train_mlp.py"),
+    "dqn": (("dqn",), "experiments/train_dqn.py"),
+    "hrl": (("hrl",), "experiments/train_dqn.py --agent hrl"),
+    "flow": (("pi0", "pi05", "openvla"), "experiments/finetune_flow_head.py"),
 }
 POLICIES = (*BUILTIN, *LEARNED)
 
 
-def policy_action_space(name: str, checkpoint: Path | None = None) -> str:
-    _check_name(name)
-    return LEARNED[name][1] if name in LEARNED else "ee_delta"
+def is_artifact_name(policy: str) -> bool:
+    """A --policy value that is not a built-in or learned name is a path to an artifact."""
+    return policy not in POLICIES
 
 
-def load_policy(name: str, env, checkpoint: Path | None = None):
-    """-> (Policy, params) for `env`."""
-    _check_name(name)
-    if name in BUILTIN:
-        return BUILTIN[name](env), None
-    module, _, trainer = LEARNED[name]
-    if checkpoint is None:
-        raise ValueError(f"policy {name!r} needs --checkpoint PATH; train one with `python {trainer}`.")
-    checkpoint = Path(checkpoint)
-    if not checkpoint.exists():
-        raise FileNotFoundError(
-            f"checkpoint {str(checkpoint)!r} for policy {name!r} does not exist; train one with `python {trainer}`."
-        )
-    return importlib.import_module(module).load_policy(env, checkpoint)
+@contextlib.contextmanager
+def artifact_path(policy: str, checkpoint: pathlib.Path | None = None) -> Iterator[pathlib.Path | None]:
+    """The artifact a --policy / --checkpoint pair means (None for a built-in policy).
 
+    A training checkpoint is exported into a temporary directory that lives for the `with` block.
+    """
+    if policy in BUILTIN:
+        if checkpoint is not None:
+            raise ValueError(f"policy {policy!r} is built in and takes no --checkpoint (got {checkpoint})")
+        yield None
+        return
+    if policy in LEARNED:
+        accepted, trainer = LEARNED[policy]
+        if checkpoint is None:
+            raise ValueError(f"policy {policy!r} needs --checkpoint PATH; train one with `python {trainer}`, "
+                             "or pass its artifact as --policy PATH")
+        path = pathlib.Path(checkpoint)
+    else:
+        accepted, trainer, path = None, None, pathlib.Path(policy)
+        if checkpoint is not None:
+            raise ValueError(f"--policy {policy} is an artifact path; drop --checkpoint {checkpoint}")
+    if not path.exists():
+        how = f"train one with `python {trainer}`" if trainer else f"choose one of {list(POLICIES)} or an artifact path"
+        raise FileNotFoundError(f"{'checkpoint' if trainer else 'policy'} {str(path)!r} does not exist; {how}.")
+    with contextlib.ExitStack() as stack:
+        if not artifact.is_artifact(path):
+            from mjxbench.policies.export import export_run
 
-def _check_name(name: str) -> None:
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose one of {list(POLICIES)}.")
+            tmp = pathlib.Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mjxbench-export-")))
+            path = export_run(path, tmp / artifact.ARTIFACT_DIR)
+        spec = artifact.read_spec(path)
+        if accepted is not None and spec.family not in accepted:
+            raise artifact.ArtifactError(f"{spec.path} holds a {spec.family!r} policy, not {policy!r}; evaluate it with "
+                                         f"--policy {spec.path}")
+        yield spec.path

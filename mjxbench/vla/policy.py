@@ -29,6 +29,8 @@ import jax.numpy as jnp
 
 from mjxbench.agents import checkpoint as ckpt
 from mjxbench.policies import Policy
+from mjxbench.policies.artifact import Family, register_family
+from mjxbench.policies.artifact import save as save_artifact
 from mjxbench.vla.backbone import get_backbone
 from mjxbench.vla.data import CAMERA_KEYS, obs_state
 from mjxbench.vla.flow_head import FlowHeadConfig, Normalizer
@@ -264,3 +266,41 @@ def load_policy(env, checkpoint) -> tuple[Policy, dict]:
     variant, head, meta = restore_policy(path)
     policy = make_vla_policy(variant, int(meta["replan_every"]), meta["backbone"], image_sizes(meta))
     return policy, vla_params(head, env.task.instruction, meta["backbone"])
+
+
+# -- the artifact families (pi0, pi05, openvla) ------------------------------------------------------
+def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int) -> dict:
+    return {"variant": variant_spec(variant), "image_size": int(sizes["agent"]), "wrist_size": int(sizes["wrist"]),
+            "backbone": backbone, "replan_every": int(replan_every)}
+
+
+def _build_artifact(config, env):
+    variant = variant_from_spec(config["variant"])
+    like = jax.eval_shape(lambda: _policy_like(variant))
+    return make_vla_policy(variant, int(config["replan_every"]), config["backbone"], image_sizes(config)), like
+
+
+def _deploy(head, config, env):
+    # The backbone is frozen pretrained weights: not stored in the artifact, loaded by name.
+    return vla_params(head, env.task.instruction, config["backbone"])
+
+
+def _wrap_env(config, env):
+    return env if isinstance(env, VisionEnv) else VisionEnv(env, int(config["image_size"]), int(config["wrist_size"]))
+
+
+for _name in ("pi0", "pi05", "openvla"):
+    register_family(Family(_name, ACTION_SPACE, _build_artifact, trainer=f"experiments/finetune_flow_head.py --variant {_name}",
+                           deploy=_deploy, wrap_env=_wrap_env))
+
+
+def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path:
+    """Write the policy artifact of a VLA policy checkpoint (a finetune_flow_head.py run or its policy/)."""
+    from mjxbench.envs import make
+
+    variant, head, meta = restore_policy(checkpoint)
+    sizes = image_sizes(meta)
+    env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"])
+    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]))
+    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history")}
+    return save_artifact(out, family=variant.name, params=head, config=config, env=env, command=command, extra=extra)

@@ -6,7 +6,8 @@ A policy is a pair of pure functions: `init(params, obs, key) -> carry` and
 inside `lax.scan` and `vmap`.
 """
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
