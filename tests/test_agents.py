@@ -77,7 +77,7 @@ def desk():
     run = jax.jit(jax.vmap(make_rollout(env, policy, STEPS, record=True), in_axes=(None, 0)))
     seeds = np.arange(N_DEMOS)
     blank = placeholder.params(jax.tree_util.tree_map(lambda a: a[0], jax.vmap(placeholder.init)(*dqn.run_keys(CONFIG, [0]))))
-    outcome, traj = jax.device_get(run((False, blank), rollout_keys(0, seeds)))
+    outcome, traj = jax.device_get(run((False, blank), rollout_keys(0, seeds, "demonstration")))
     episodes, distance = to_episodes(env, outcome, traj, seeds)
     steps = demo_steps(episodes)
     train, val = steps.split(0.34, 0)
@@ -145,7 +145,7 @@ def test_tiny_dqn_beats_random(desk, trained):
     trainer, state = trained["trainer"], trained["state"]
     assert trained["history"][-1]["val_accuracy"][0] > trained["history"][0]["val_accuracy"][0] - 1e-6
     first = jax.tree_util.tree_map(lambda a: a[0], state)
-    keys = rollout_keys(7, np.arange(N_EVAL))  # placements none of the demonstrations had
+    keys = rollout_keys(0, np.arange(N_EVAL))  # test placements: none of the demonstrations had them
     greedy = jax.device_get(desk["run"]((True, trainer.params(first, 0.0)), keys))[0]
     random = jax.device_get(desk["run"]((True, trainer.params(first, 1.0)), keys))[0]
     assert greedy["pickup"].mean() > random["pickup"].mean(), (greedy["pickup"], random["pickup"])

@@ -18,7 +18,7 @@ from mjxbench.agents import checkpoint as ckpt
 from mjxbench.agents import dqn, hrl, mlp_bc
 from mjxbench.agents.networks import DemoSteps
 from mjxbench.envs import make
-from mjxbench.envs.placements import MAX_SEED, PURPOSES, placement_keys
+from mjxbench.envs.placements import MAX_SEED, PURPOSES, placement_keys, training_keys
 from mjxbench.eval.evaluator import EvalConfig
 from mjxbench.policies import ArtifactError, artifact, load, read_spec, save
 from mjxbench.policies.export import export_run, recipe
@@ -169,6 +169,9 @@ def test_placement_streams_are_disjoint():
     plain = {tuple(np.asarray(jax.random.fold_in(jax.random.PRNGKey(s), i))) for s in seeds for i in range(64)}
     assert not plain & {tuple(k) for k in every}
     np.testing.assert_array_equal(placement_keys("test", 3, [5, 6]), placement_keys("test", 3, [5, 6]))
+    # Random training placements (DQN's online episodes) live in purpose 0, outside every stream.
+    random = np.asarray(training_keys(jax.random.split(jax.random.PRNGKey(0), 4096)))
+    assert np.all(random[:, 0] >> 30 == 0) and np.all(every[:, 0] >> 30 >= 1)
     with pytest.raises(ValueError, match="unknown placement purpose 'train'"):
         placement_keys("train", 0, [0])
     with pytest.raises(ValueError, match=r"seed -1 must be an int in \[0, 1073741823\]"):

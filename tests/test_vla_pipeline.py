@@ -16,8 +16,10 @@ from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.vla import data as vdata
 from mjxbench.vla.backbone import get_backbone
+from mjxbench.policies import artifact
 from mjxbench.vla.policy import (
     VisionEnv,
+    export_artifact,
     load_policy,
     make_vla_policy,
     read_policy_meta,
@@ -155,10 +157,21 @@ def test_lora_trains_only_adapters(trained, variant, tmp_path):
     assert changed and all(p.startswith("trunk/") and p.endswith("kernel") for p in changed)
 
 
-def test_policy_runs_in_the_evaluator(trained, env):
+def test_policy_runs_in_the_evaluator(trained, env, tmp_path):
     vision_env = wrap_env(env, trained["policy_dir"])
     assert isinstance(vision_env, VisionEnv) and vision_env.image_size == SIZE
-    policy, params = load_policy(vision_env, trained["policy_dir"].parent)  # a run dir means its policy
+    _, direct = load_policy(vision_env, trained["policy_dir"].parent)  # a run dir means its policy
+    # The policy artifact of the same checkpoint: the env it needs and the same params.
+    path = export_artifact(trained["policy_dir"], tmp_path / "artifact")
+    spec = artifact.read_spec(path)
+    assert spec.family == "pi0" and {"images/agent", "images/wrist"} <= set(spec.obs_spec)
+    vision_env = artifact.env_for(path, env)
+    assert isinstance(vision_env, VisionEnv) and vision_env.image_size == SIZE
+    with pytest.raises(artifact.ArtifactError, match=r"obs\['images/agent'\]: artifact uint8\(32, 32, 3\), env absent"):
+        artifact.load(path, env)
+    policy, params = artifact.load(path, vision_env)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(direct), strict=True):
+        np.testing.assert_array_equal(a, b)
     result = Evaluator(vision_env, policy, EvalConfig(n_rollouts=2, max_steps=30)).evaluate(params)
     assert result["n_rollouts"] == 2 and 0 <= result["pickup"]["rate"] <= 1
     assert all(0 < n <= 30 for n in result["per_rollout"]["episode_length"])

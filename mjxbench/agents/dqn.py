@@ -44,6 +44,7 @@ import optax
 
 from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_features
 from mjxbench.envs import controllers as ctl
+from mjxbench.envs.placements import training_keys
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.policies import Policy, stateless
 from mjxbench.policies.artifact import Family, register_family
@@ -383,7 +384,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         key, k_obs, k_eps, k_rand, k_act, k_exec, k_reset, k_demo, k_replay = jax.random.split(state.key, 9)
         n_env = config.num_envs
         # Auto-reset at the start of an iteration: envs whose episode ended last time start anew.
-        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, n_env))
+        fresh = jax.vmap(env.reset)(training_keys(jax.random.split(k_reset, n_env)))
         ended = state.env.done > 0
         current = jax.tree_util.tree_map(
             lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)

@@ -9,8 +9,9 @@ built directly from those three numbers, without hashing:
 This map is injective: the top two bits of the first word name the purpose, the low 30 bits the
 seed, the second word the index. So two different (purpose, seed, index) triples always give two
 different keys, and in particular no seed of one purpose can reproduce a placement key of
-another purpose. Purpose ids start at 1, which also keeps every stream apart from the keys
-`jax.random.PRNGKey(s)` (first word 0) that the rest of the code uses for training RNG.
+another purpose. Purpose ids start at 1: purpose 0 (top bits 00) is training, where placements
+are drawn at random (`training_keys`, e.g. DQN's online episodes) and `jax.random.PRNGKey(s)`
+(first word 0) seeds training RNG, so training never starts an episode at a stream's placement.
 
 Use "demonstration" when collecting, "validation" for model selection, "test" for every reported
 number (`experiments/evaluate.py`, trainers' final evaluations). A result records its stream as
@@ -52,6 +53,11 @@ def placement_keys(purpose: str, seed: int, indices) -> jax.Array:
         raise RuntimeError("placement keys are raw threefry keys; set jax_default_prng_impl back to threefry2x32")
     idx = idx.astype(np.uint32)
     return jnp.stack([jnp.full(idx.shape, word, jnp.uint32), jnp.asarray(idx)], axis=1)
+
+
+def training_keys(keys: jax.Array) -> jax.Array:
+    """Random keys (..., 2) moved into purpose 0 (their first word's top two bits cleared)."""
+    return keys.at[..., 0].set(keys[..., 0] & jnp.uint32(MAX_SEED))
 
 
 def stream(purpose: str, seed: int) -> dict:
