@@ -61,6 +61,19 @@ def test_scripted_motion_achieves_every_stage(driver, expert_run):
     assert np.all(np.asarray(final.metrics["peak_force"]) > 0.5 * weight)
 
 
+def test_contact_normal_forces_match_mjx_contact_force(driver, expert_run):
+    """The one-gather normal forces equal MJX's per-contact `contact_force` on a loaded state."""
+    from mujoco.mjx._src.support import contact_force
+
+    from mjxbench.envs.panel_env import _contact_normal_forces
+
+    d = jax.tree_util.tree_map(lambda x: x[0], expert_run[-1].data)
+    model = driver.env.mjx_model
+    expected = np.array([contact_force(model, d, i)[0] for i in range(d._impl.contact.dim.shape[0])])
+    assert expected.max() > 1.0  # the installed piece rests on the target
+    np.testing.assert_allclose(np.asarray(_contact_normal_forces(model, d)), expected, rtol=1e-6, atol=1e-6)
+
+
 def test_suction_attaches_only_on_contact_and_lifts_the_piece(driver, expert_run):
     attached = np.array([np.asarray(s.info["attached"]) for s in expert_run])  # (T, B)
     commanded = np.array([np.asarray(s.info["suction_cmd"]) for s in expert_run])

@@ -46,7 +46,8 @@ def switch_policy(env):
 
 @pytest.fixture(scope="module")
 def evaluator(env):
-    return Evaluator(env, switch_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS))
+    # check_every=30 does not divide STEPS: the padded last chunk is exercised too.
+    return Evaluator(env, switch_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=30))
 
 
 def test_expert_succeeds_and_baselines_do_not(evaluator):
@@ -87,6 +88,16 @@ def test_chunks_match_unsplit(env, evaluator):
     _assert_same_outcomes(whole, split)
 
 
+def test_early_stop_matches_full_length(env, evaluator):
+    """Stopping once every rollout has finished changes no outcome: the expert's rollouts end
+    early, those of EXPERT_IF_RIGHT partly never (so the loop also runs to max_steps)."""
+    full = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=None))
+    for mode in (EXPERT, EXPERT_IF_RIGHT):
+        early = evaluator.outcomes(jnp.int32(mode))
+        assert early["episode_length"].min() < STEPS
+        _assert_same_outcomes(full.outcomes(jnp.int32(mode)), early, atol=0)
+
+
 def _assert_same_outcomes(a, b, atol=1e-2):
     """Stage outcomes and lengths exactly; floats closely (XLA may vectorise other batch sizes
     differently, so continuous values can differ in the last bits and drift over an episode)."""
@@ -104,7 +115,6 @@ def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
         import os, json
         os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
         import mjxbench, jax, jax.numpy as jnp
-        jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/mjxbench/jax"))
         assert jax.local_device_count() == 2
         from mjxbench.envs import make
         from mjxbench.eval.evaluator import EvalConfig, Evaluator
@@ -126,3 +136,5 @@ def test_bad_config_is_named():
         EvalConfig(n_rollouts=0)
     with pytest.raises(ValueError, match="chunk_size=0"):
         EvalConfig(chunk_size=0)
+    with pytest.raises(ValueError, match="check_every=0"):
+        EvalConfig(check_every=0)

@@ -157,8 +157,7 @@ class PanelEnv(brax_base.Env):
             mocap_quat=d.mocap_quat.at[self._target_mocap].set(mocap_quat),
             eq_active=jnp.zeros_like(d.eq_active),
         )
-        model = self._model(self._base_eq_data, model_scale)
-        d = mjx.forward(model, d)
+        d = self._pose_only_forward(self._model(self._base_eq_data, model_scale), d)
         info = {
             "rng": k_next,
             "step": jnp.zeros((), jnp.int32),
@@ -279,6 +278,19 @@ class PanelEnv(brax_base.Env):
             )
         return model
 
+    @staticmethod
+    def _pose_only_forward(model: mjx.Model, d: mjx.Data) -> mjx.Data:
+        """Everything reset's observation and the first step read, without dynamics or contacts.
+
+        The first `mjx.step` recomputes contacts, constraints and forces from qpos/qvel anyway,
+        and at rest, away from the cup, the wrist force/torque sensor reads what it reads at the
+        home keyframe (kept from `_data0`). A full `mjx.forward` here compiled collision and the
+        solver a second time into every program that resets (half the compile of a rollout).
+        """
+        d = mjx.kinematics(model, d)
+        d = mjx.com_pos(model, d)
+        return mjx.camlight(model, d)
+
     def _site_jacobian(self, d: mjx.Data) -> jnp.ndarray:
         jacp, jacr = mjx.jac(self.mjx_model, d, d.site_xpos[self._cup_site], self._cup_body)
         return jnp.concatenate([jacp.T, jacr.T])[:, : self.n_joints]
@@ -335,10 +347,7 @@ class PanelEnv(brax_base.Env):
         piece_target = ((g1 == self._piece_geom) & jnp.isin(g2, self._target_geoms)) | (
             (g2 == self._piece_geom) & jnp.isin(g1, self._target_geoms)
         )
-        # contact_force indexes MJX's static efc layout, so slots are visited in Python.
-        normal = jnp.stack(
-            [mjx._src.support.contact_force(model, d, i)[0] for i in range(g1.shape[0])]
-        )
+        normal = _contact_normal_forces(model, d)
         return jnp.sum(jnp.where(piece_target, normal, 0.0))
 
     def _obs(self, d: mjx.Data, info) -> dict[str, jax.Array]:
@@ -365,6 +374,26 @@ class PanelEnv(brax_base.Env):
         """[dpos, drot] (world frame) from the cup's pose in `obs` to a target pose."""
         drot = quat_to_axis_angle(quat_mul(target_quat, quat_conj(obs["ee"][3:])))
         return jnp.concatenate([target_pos - obs["ee"][:3], drot])
+
+
+def _contact_normal_forces(model: mjx.Model, d: mjx.Data) -> jnp.ndarray:
+    """(ncon,) normal force of every contact slot, as `mjx.contact_force(...)[0]` per slot.
+
+    MJX's efc layout is static (numpy addresses), so one gather reads every slot's rows; calling
+    contact_force slot by slot traced a separate slice-and-scatter per contact into the step.
+    """
+    contact = d._impl.contact
+    adr, dim = np.asarray(contact.efc_address), np.asarray(contact.dim)
+    # Pyramidal cones: the normal force is the sum of a contact's 2(dim-1) pyramid rows (1 if
+    # frictionless); elliptic cones keep it in the first row.
+    pyramidal = int(model.opt.cone) == int(mujoco.mjtCone.mjCONE_PYRAMIDAL)
+    rows = np.where(dim == 1, 1, 2 * (dim - 1)) if pyramidal else np.ones_like(dim)
+    offsets = np.arange(max(int(rows.max(initial=1)), 1))
+    index = np.maximum(adr, 0)[:, None] + offsets[None]
+    valid = (offsets[None] < rows[:, None]) & (adr[:, None] >= 0)
+    efc_force = d._impl.efc_force
+    index = np.minimum(index, max(efc_force.shape[0] - 1, 0))
+    return jnp.sum(jnp.where(valid, efc_force[index], 0.0), axis=1)
 
 
 def make(

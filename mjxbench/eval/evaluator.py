@@ -29,6 +29,9 @@ class EvalConfig:
     max_steps: int | None = None  # defaults to the env's episode length
     chunk_size: int | None = None  # rollouts per program run (memory); None runs all at once
     devices: int | None = None  # shard each chunk over this many devices; None: all local devices
+    # Steps between checks that every rollout has finished (then the run stops early, with the
+    # same outcomes); None steps every rollout for max_steps.
+    check_every: int | None = 25
 
     def __post_init__(self):
         if self.n_rollouts < 1:
@@ -37,6 +40,8 @@ class EvalConfig:
             raise ValueError(f"chunk_size={self.chunk_size} must be >= 1 or None.")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps={self.max_steps} must be >= 1.")
+        if self.check_every is not None and self.check_every < 1:
+            raise ValueError(f"check_every={self.check_every} must be >= 1 or None.")
 
 
 def rollout_keys(seed: int, indices: np.ndarray) -> jax.Array:
@@ -44,29 +49,35 @@ def rollout_keys(seed: int, indices: np.ndarray) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
 
 
-def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None):
+def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, chunk_steps=None):
     """-> fn(params, key) -> per-rollout outcome dict, and with `record` the trajectory.
 
     The trajectory holds, per step, the observation the policy saw, its action, the metrics after
     the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
     (e.g. camera images rendered from the MJX data).
+
+    Without `record`, `chunk_steps` runs the episode in chunks of that many steps inside a
+    `lax.while_loop` that stops once the rollout has finished; under `vmap` the loop runs until
+    every rollout of the batch has (an expert finishes in ~60 of 300 steps). Step t always uses
+    the t-th of the same per-step keys, so the outcomes equal those of the full-length scan.
     """
+    if record and chunk_steps is not None:
+        raise ValueError("record=True needs the full-length scan (fixed-shape trajectories); pass chunk_steps=None.")
+    chunk = int(chunk_steps or max_steps)
+    n_chunks = -(-max_steps // chunk)
 
     def rollout(params, key):
-        k_reset, k_init, k_run = jax.random.split(key, 3)
-        state = env.reset(k_reset)
-        carry = policy.init(params, state.obs, k_init)
-
-        def body(c, k):
+        def body(c, xs):
             state, carry, length, finished = c
+            k, t = xs
             action, carry = policy.apply(params, state.obs, carry, k)
             next_state = env.step(state, action)
-            # After the episode ends the state is held, so latched metrics stay as they were.
-            next_state = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(finished, old, new), next_state, state
-            )
+            # After the episode ends (or past max_steps, in a padded last chunk) the state is held,
+            # so latched metrics stay as they were.
+            hold = finished | (t >= max_steps)
+            next_state = jax.tree_util.tree_map(lambda new, old: jnp.where(hold, old, new), next_state, state)
             done_now = (next_state.done > 0) | (next_state.metrics["align"] > 0)
-            length = jnp.where(finished, length, length + 1)
+            length = jnp.where(hold, length, length + 1)
             out = None
             if record:
                 out = {"obs": state.obs, "action": action, "metrics": next_state.metrics, "valid": ~finished}
@@ -74,8 +85,28 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
                     out["observed"] = observe(state)
             return (next_state, carry, length, finished | done_now), out
 
+        k_reset, k_init, k_run = jax.random.split(key, 3)
+        state = env.reset(k_reset)
+        carry = policy.init(params, state.obs, k_init)
+        # split(k, n)[t] does not depend on n, so padding to whole chunks keeps step t's key.
+        keys = jax.random.split(k_run, n_chunks * chunk)
+        steps = jnp.arange(n_chunks * chunk, dtype=jnp.int32)
         init = (state, carry, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-        (state, _, length, _), traj = jax.lax.scan(body, init, jax.random.split(k_run, max_steps))
+        traj = None
+        if n_chunks == 1:
+            final, traj = jax.lax.scan(body, init, (keys, steps))
+        else:
+            keys = keys.reshape(n_chunks, chunk, *keys.shape[1:])
+            steps = steps.reshape(n_chunks, chunk)
+
+            def run_chunk(wc):
+                i, c = wc
+                return i + 1, jax.lax.scan(body, c, (keys[i], steps[i]))[0]
+
+            _, final = jax.lax.while_loop(
+                lambda wc: (wc[0] < n_chunks) & ~wc[1][3], run_chunk, (jnp.zeros((), jnp.int32), init)
+            )
+        state, _, length, _ = final
         m = state.metrics
         outcome = {
             "pickup": m["pickup"] > 0,
@@ -107,7 +138,8 @@ class Evaluator:
         # Each device gets an equal share of a chunk; pad the chunk up to a multiple of devices.
         self.chunk = int(np.ceil(chunk / n_dev) * n_dev)
         self.mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("rollouts",))
-        batched = jax.vmap(make_rollout(env, policy, self.max_steps), in_axes=(None, 0))
+        rollout = make_rollout(env, policy, self.max_steps, chunk_steps=config.check_every)
+        batched = jax.vmap(rollout, in_axes=(None, 0))
         sharding = NamedSharding(self.mesh, PartitionSpec("rollouts"))
         self._run = jax.jit(batched, in_shardings=(None, sharding), out_shardings=sharding)
         self.compile_seconds: float | None = None
