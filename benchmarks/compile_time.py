@@ -39,14 +39,18 @@ def _programs(env, batch):
 
 
 def _compile(fn, args):
+    """-> (trace+lower s, compile wall s, compile CPU s, optimised HLO instructions).
+
+    CPU seconds of this process are reported beside wall seconds: on a shared machine they are
+    the steadier measure of what XLA:CPU's (single-threaded) compile costs."""
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     lower_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     compiled = lowered.compile()
-    compile_s = time.perf_counter() - t0
+    compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - c0
     hlo = compiled.as_text() or ""
-    return lower_s, compile_s, sum(1 for line in hlo.splitlines() if " = " in line)
+    return lower_s, compile_s, compile_cpu, sum(1 for line in hlo.splitlines() if " = " in line)
 
 
 def measure(scene: str, batch: int) -> list[dict]:
@@ -57,20 +61,21 @@ def measure(scene: str, batch: int) -> list[dict]:
             jax.config.update("jax_compilation_cache_dir", cache)
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cc.reset_cache()
-            lower_s, cold_s, n_hlo = _compile(fn, args)
+            lower_s, cold_s, cold_cpu, n_hlo = _compile(fn, args)
             jax.clear_caches()
-            _, warm_s, _ = _compile(fn, args)
+            _, warm_s, _, _ = _compile(fn, args)
             cc.reset_cache()
-        rows.append(dict(scene=scene, program=name, batch=batch, lower_s=lower_s, compile_cold_s=cold_s,
+        rows.append(dict(scene=scene, program=name, batch=batch, lower_s=lower_s, compile_cold_s=cold_s, compile_cold_cpu_s=cold_cpu,
                          compile_warm_s=warm_s, hlo_instructions=n_hlo))
-        print(f"| {scene} | {name} | {batch} | {lower_s:.1f} | {cold_s:.1f} | {warm_s:.2f} | {n_hlo:,} |", flush=True)
+        print(f"| {scene} | {name} | {batch} | {lower_s:.1f} | {cold_s:.1f} ({cold_cpu:.1f}) | {warm_s:.2f} | {n_hlo:,} |",
+              flush=True)
     return rows
 
 
 def main(args: Args) -> None:
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.local_device_count()}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS')}, load {os.getloadavg()[0]:.1f}")
-    print("| scene | program | batch | trace+lower (s) | compile cold (s) | compile warm (s) | HLO instructions |")
+    print("| scene | program | batch | trace+lower (s) | compile cold wall (CPU) s | compile warm (s) | HLO instructions |")
     print("|---|---|---|---|---|---|---|")
     rows = [r for scene in args.scenes for r in measure(scene, args.batch)]
     write_result_json(args.out, {"rows": rows, "load_average": os.getloadavg(), **provenance(args)})

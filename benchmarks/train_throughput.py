@@ -12,6 +12,7 @@ run; an online iteration is one step of each env plus --updates-per-iteration up
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import time
 
@@ -81,8 +82,11 @@ def main(args: Args) -> list[dict]:
         rows.append(row)
         print(f"num_envs={n_env:5d} seeds={args.seeds}: offline {row['offline_updates_per_s']:8.0f} updates/s | online "
               f"{row['online_env_steps_per_s']:8.0f} env steps/s, {row['online_updates_per_s']:6.0f} updates/s | compile "
-              f"init {init_s:.0f}s, offline {row['compile_s']['offline']:.0f}s, online {row['compile_s']['online']:.0f}s")
-    write_result_json(args.out, {"benchmark": "train_throughput", "scene": args.scene, "rows": rows, **provenance(args)})
+              f"init {init_s:.0f}s, offline {row['compile_s']['offline']:.0f}s, online {row['compile_s']['online']:.0f}s", flush=True)
+        # Written after every setting, so a run stopped at a time limit keeps what it measured.
+        write_result_json(args.out, {"benchmark": "train_throughput", "scene": args.scene, "rows": rows,
+                                     "device": jax.devices()[0].device_kind, "load_average": os.getloadavg(),
+                                     **provenance(args)})
     print(f"wrote {args.out}")
     return rows
 

@@ -113,7 +113,7 @@ def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
     script = textwrap.dedent(
         f"""
         import os, json
-        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        os.environ["MJXBENCH_HOST_DEVICES"] = "2"
         import mjxbench, jax, jax.numpy as jnp
         assert jax.local_device_count() == 2
         from mjxbench.envs import make
@@ -127,7 +127,7 @@ def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
     )
     subprocess.run([sys.executable, "-c", script], check=True, timeout=900)
     sharded = json.load(open(tmp_path / "out.json"))
-    single = Evaluator(env, random_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=20)).outcomes(None)
+    single = Evaluator(env, random_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=20, devices=1)).outcomes(None)
     _assert_same_outcomes(single, {k: np.asarray(v, dtype=np.asarray(single[k]).dtype) for k, v in sharded.items()})
 
 

@@ -14,10 +14,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import Policy
+from mjxbench.sharding import batch_sharding
 
 STAGES = ("pickup", "place", "align")
 
@@ -137,10 +137,10 @@ class Evaluator:
         chunk = config.chunk_size or config.n_rollouts
         # Each device gets an equal share of a chunk; pad the chunk up to a multiple of devices.
         self.chunk = int(np.ceil(chunk / n_dev) * n_dev)
-        self.mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("rollouts",))
         rollout = make_rollout(env, policy, self.max_steps, chunk_steps=config.check_every)
         batched = jax.vmap(rollout, in_axes=(None, 0))
-        sharding = NamedSharding(self.mesh, PartitionSpec("rollouts"))
+        sharding = batch_sharding(n_dev)
+        self.mesh = sharding.mesh
         self._run = jax.jit(batched, in_shardings=(None, sharding), out_shardings=sharding)
         self.compile_seconds: float | None = None
 

@@ -1,0 +1,39 @@
+"""Splitting a batch across host devices gives what a plain vmap gives (conftest forces 2)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjxbench.envs import make
+from mjxbench.sharding import devices_for, vmap_split
+
+
+def test_devices_for_divides_the_batch():
+    n = jax.local_device_count()
+    assert n == 2
+    assert devices_for(4) == 2 and devices_for(3) == 1 and devices_for(1) == 1 and devices_for(4, devices=1) == 1
+
+
+def test_split_env_step_matches_vmap():
+    env = make("desk", perturbation="paper")
+    batch = 2
+    keys = jax.random.split(jax.random.PRNGKey(3), batch)
+    action = jnp.zeros((batch, 7)).at[:, 2].set(-0.5).at[:, 0].set(0.3)
+
+    def run(reset, step):
+        return jax.jit(lambda k: step(reset(k), action))(keys)
+
+    split = run(vmap_split(env.reset, batch), vmap_split(env.step, batch))
+    plain = run(jax.vmap(env.reset), jax.vmap(env.step))
+    assert len(split.data.qpos.sharding.device_set) == 2
+    for a, b in zip(jax.tree_util.tree_leaves(split), jax.tree_util.tree_leaves(plain), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_bad_host_device_count_is_named(monkeypatch):
+    from mjxbench import _xla
+
+    monkeypatch.setenv("MJXBENCH_HOST_DEVICES", "two")
+    with pytest.raises(ValueError, match="MJXBENCH_HOST_DEVICES='two'"):
+        _xla.host_devices()
