@@ -81,7 +81,8 @@ def test_same_seed_same_json_and_seeds_differ(env, evaluator):
 
 
 def test_chunks_match_unsplit(env, evaluator):
-    chunked = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, chunk_size=3))
+    # One device here, so the chunk is not padded to a multiple of the (forced) two.
+    chunked = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, chunk_size=3, devices=1))
     assert chunked.chunk == 3
     whole = evaluator.outcomes(jnp.int32(EXPERT))
     split = chunked.outcomes(jnp.int32(EXPERT))
