@@ -26,6 +26,7 @@ from mujoco import rollout
 
 from mjxbench.envs import make
 from mjxbench.provenance import provenance, write_result_json
+from mjxbench.sharding import check_cpu_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +92,11 @@ def main(args: Args) -> None:
             for n_dev in args.devices:
                 n_dev = n_dev or jax.local_device_count()
                 if batch % n_dev:
+                    continue
+                try:
+                    check_cpu_batch(batch, n_dev, "batch")
+                except ValueError as refused:
+                    print(f"| {scene} | {batch} | {n_dev} | refused: {refused} | | |", flush=True)
                     continue
                 rate, compile_s = mjx_rate(env, batch, args.steps, n_dev)
                 rows.append(dict(scene=scene, batch=batch, devices=n_dev, mjx_steps_per_s=rate, compile_s=compile_s,

@@ -39,3 +39,20 @@ def vmap_split(fn: Callable, batch: int) -> Callable:
     mesh = batch_sharding(n).mesh
     return jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(AXIS),
                          check_vma=False)
+
+
+# XLA:CPU (jaxlib 0.10.2) never finishes a vmapped MJX step at 512 or more envs per device: after
+# compiling, every thread of the process waits on a futex and no CPU time is used (reproduced at
+# 1024 envs split over 2 devices, with and without --xla_cpu_multi_thread_eigen=false); 256 runs.
+MAX_CPU_BATCH_PER_DEVICE = 256
+
+
+def check_cpu_batch(batch: int, n_devices: int, what: str) -> None:
+    """Refuse a batch that would hang XLA:CPU, naming the value and the fix."""
+    per_device = -(-batch // max(n_devices, 1))
+    if jax.default_backend() == "cpu" and per_device > MAX_CPU_BATCH_PER_DEVICE:
+        raise ValueError(
+            f"{what}={batch} puts {per_device} envs on each of {n_devices} CPU device(s); XLA:CPU hangs on MJX "
+            f"batches above {MAX_CPU_BATCH_PER_DEVICE} per device. Use at most "
+            f"{MAX_CPU_BATCH_PER_DEVICE * n_devices} (e.g. EvalConfig.chunk_size), or a GPU."
+        )

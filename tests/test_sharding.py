@@ -37,3 +37,19 @@ def test_bad_host_device_count_is_named(monkeypatch):
     monkeypatch.setenv("MJXBENCH_HOST_DEVICES", "two")
     with pytest.raises(ValueError, match="MJXBENCH_HOST_DEVICES='two'"):
         _xla.host_devices()
+
+
+def test_batches_that_hang_xla_cpu_are_refused_or_chunked():
+    from mjxbench.eval.evaluator import EvalConfig, Evaluator
+    from mjxbench.policies import noop_policy
+    from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, check_cpu_batch
+
+    limit = 2 * MAX_CPU_BATCH_PER_DEVICE
+    check_cpu_batch(limit, 2, "batch")
+    with pytest.raises(ValueError, match=f"batch={limit + 2} puts {MAX_CPU_BATCH_PER_DEVICE + 1} envs"):
+        check_cpu_batch(limit + 2, 2, "batch")
+    env = make("desk", perturbation="paper")
+    # An unchunked evaluation is split into programs of at most the limit; an explicit one is refused.
+    assert Evaluator(env, noop_policy(env), EvalConfig(n_rollouts=1000)).chunk == limit
+    with pytest.raises(ValueError, match="EvalConfig.chunk_size=1000"):
+        Evaluator(env, noop_policy(env), EvalConfig(n_rollouts=1000, chunk_size=1000))

@@ -46,7 +46,7 @@ from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_featur
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.policies import Policy, stateless
-from mjxbench.sharding import vmap_split
+from mjxbench.sharding import check_cpu_batch, devices_for, vmap_split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -382,6 +382,8 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
     # The envs are split across local devices (both CPU cores; several GPUs); the network work
     # is small beside the physics and runs replicated.
     env_reset, env_step = vmap_split(env.reset, config.num_envs), vmap_split(env.step, config.num_envs)
+    if config.online_iterations:
+        check_cpu_batch(config.num_envs, devices_for(config.num_envs), "DQNConfig.num_envs")
 
     def online_iteration(state: DQNState, demo):
         key, k_obs, k_eps, k_rand, k_act, k_exec, k_reset, k_demo, k_replay = jax.random.split(state.key, 9)

@@ -21,7 +21,7 @@ from mjxbench.demos.expert import make_expert
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
-from mjxbench.sharding import batch_sharding, devices_for
+from mjxbench.sharding import batch_sharding, check_cpu_batch, devices_for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +85,7 @@ class Collector:
         self.max_steps = int(config.max_steps or env.episode_steps)
         rollout = make_rollout(env, self.policy, self.max_steps, record=True, observe=_image_observer(env, config))
         # Rollouts are split across local devices (both CPU cores) when they divide the batch.
+        check_cpu_batch(config.batch_size, devices_for(config.batch_size), "CollectConfig.batch_size")
         sharding = batch_sharding(devices_for(config.batch_size))
         self._run = jax.jit(jax.vmap(rollout, in_axes=(None, 0)), in_shardings=(None, sharding), out_shardings=sharding)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import Policy
-from mjxbench.sharding import batch_sharding
+from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding, check_cpu_batch
 
 STAGES = ("pickup", "place", "align")
 
@@ -135,8 +135,11 @@ class Evaluator:
                 "with XLA_FLAGS=--xla_force_host_platform_device_count=N before JAX starts."
             )
         chunk = config.chunk_size or config.n_rollouts
+        if config.chunk_size is None and jax.default_backend() == "cpu":
+            chunk = min(chunk, MAX_CPU_BATCH_PER_DEVICE * n_dev)  # larger batches hang XLA:CPU
         # Each device gets an equal share of a chunk; pad the chunk up to a multiple of devices.
         self.chunk = int(np.ceil(chunk / n_dev) * n_dev)
+        check_cpu_batch(self.chunk, n_dev, "EvalConfig.chunk_size")
         rollout = make_rollout(env, policy, self.max_steps, chunk_steps=config.check_every)
         batched = jax.vmap(rollout, in_axes=(None, 0))
         sharding = batch_sharding(n_dev)
