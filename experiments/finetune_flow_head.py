@@ -15,7 +15,8 @@ jitted MJX loop. --from a policy checkpoint trained on another scene with --lora
 rank-R adapters on the head's transformer (base frozen); the normalisers are refitted on the new
 scene's demos. Writes <out>/result.json (Table 2 row: pickup/place/align with intervals, loss
 history, training steps/s, per-chunk latency), <out>/loss.png, train-state checkpoints in
-<out>/checkpoints and the policy checkpoint <out>/policy (experiments/evaluate.py --policy flow).
+<out>/checkpoints, TensorBoard event files in <out>/tensorboard (--no-tensorboard: none) and the
+policy checkpoint <out>/policy (experiments/evaluate.py --policy flow).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.vla.policy import POLICY_DIR, VisionEnv, make_vla_policy, restore_policy, save_policy, vla_params
@@ -82,6 +84,7 @@ class Args:
     eval_seed: int = 1000  # distinct from the collection seeds, so test placements are new
     eval_max_steps: int | None = None  # None: twice the longest demonstration used (desk ~140, ground ~240)
     latency_calls: int = 10
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, throughput, evaluation)
     head: Head = Head()
     train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()
     data: vdata.DataConfig = vdata.DataConfig()
@@ -179,6 +182,8 @@ def main(args: Args) -> dict:
         "demos": demos,
         "from": None if args.from_ is None else str(args.from_),
     }
+    chunk = args.train.steps_per_chunk
+    log = cli_log(args, {"fit": {"steps": chunk, "examples": chunk * args.train.batch_size}})
     try:
         trained = fit(
             variant,
@@ -189,6 +194,7 @@ def main(args: Args) -> dict:
             meta=run_meta,
             resume=args.resume,
             base=base,
+            on_row=log.row,
         )
     except KeyboardInterrupt:
         sys.exit(130)
@@ -231,6 +237,8 @@ def main(args: Args) -> dict:
     )
     t_eval = time.perf_counter()
     result = evaluator.evaluate(params)
+    log.rates(len(trained.history), result)
+    log.close()
     label = LABELS[variant.name]
     if args.from_ is not None:
         how = f"LoRA r{args.train.lora_rank}" if args.train.lora_rank else "fine-tuned"

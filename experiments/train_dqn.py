@@ -9,8 +9,9 @@ space (the actions the agent learns). Then: offline DQN on the demonstrations, o
 epsilon-greedy DQN in --dqn.num-envs vectorised MJX envs, seeds x --dqn.alphas runs vmapped; the
 alpha whose greedy actions agree best with the held-out demonstrations is kept and its seeds are
 evaluated with the batched evaluator (perturbed placements and the fixed one). Writes
-<out>/result.json, <out>/curves.png and orbax checkpoints in <out>/checkpoints (every
---checkpoint-every chunks and on Ctrl-C).
+<out>/result.json, <out>/curves.png, orbax checkpoints in <out>/checkpoints (every
+--checkpoint-every chunks and on Ctrl-C) and TensorBoard event files in <out>/tensorboard
+(--no-tensorboard: none).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from mjxbench.agents.networks import demo_steps, load_demos
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
+from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -54,6 +56,7 @@ class Args:
     fixed_rollouts: int = 1  # at the fixed placement; a greedy policy there is deterministic
     eval_seed: int = 1000  # evaluation placements, disjoint from the demonstrations' (demo_seed)
     checkpoint_every: int = 5  # chunks
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, online success, throughput, evaluation)
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
 
@@ -61,7 +64,7 @@ class Args:
 def run_meta(args: Args, demo_info: dict, trainer) -> dict:
     """What a checkpoint must match to be resumed by this run."""
     config = dataclasses.asdict(args)
-    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every"):
+    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard"):
         config.pop(key)  # evaluation and bookkeeping settings do not change the training state
     return {
         "trainer": "train_dqn",
@@ -110,11 +113,16 @@ def main(args: Args) -> dict:
         return {k: f"{v:.3g}" for k, v in shown.items()}
 
     meta = run_meta(args, demo_info, trainer)
+    c = args.dqn
+    log = cli_log(args, {"offline": {"updates": c.chunk},
+                         "online": {"env_steps": c.chunk * c.num_envs, "updates": c.chunk * c.updates_per_iteration}})
+    if hrl_curves is not None:
+        log.curves("subgoal", hrl_curves)
     t_train = time.perf_counter()
     try:
         state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
                                             resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                            desc=f"{args.agent} {args.scene}")
+                                            desc=f"{args.agent} {args.scene}", on_row=log.row)
     except KeyboardInterrupt:
         sys.exit(130)
     train_seconds = time.perf_counter() - t_train
@@ -139,6 +147,9 @@ def main(args: Args) -> dict:
     random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
     fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
+    log.rates(len(history), result)
+    log.rates(len(history), fixed, "eval_fixed")
+    log.close()
 
     result.update(
         policy=args.agent.upper(),

@@ -10,8 +10,8 @@ Without --demos it collects --n-demos scripted-expert demonstrations, driven in
 joint_delta gives exactly train_dqn.py's dataset. The demonstrated joint motion is smoothed
 (25-sample moving average, twice, within suction phases), split by episode into training and
 validation, and regressed by a 3-layer ReLU MLP (seeds vmapped); the policy executes its joint
-motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png and orbax checkpoints in
-<out>/checkpoints.
+motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png, orbax checkpoints in
+<out>/checkpoints and TensorBoard event files in <out>/tensorboard (--no-tensorboard: none).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from mjxbench.agents.networks import demo_steps, load_demos
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
+from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -53,6 +54,7 @@ class Args:
     fixed_rollouts: int = 1  # at the fixed placement; the MLP policy there is deterministic
     eval_seed: int = 1000
     checkpoint_every: int = 5
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, throughput, evaluation)
     bc: BCConfig = BCConfig()
 
 
@@ -74,7 +76,7 @@ def main(args: Args) -> dict:
         "trainer": "train_mlp",
         "scene": args.scene,
         "config": {k: v for k, v in dataclasses.asdict(args).items()
-                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every")},
+                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard")},
         "demos": demo_info,
         "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
     }
@@ -82,11 +84,12 @@ def main(args: Args) -> dict:
     def postfix(stage, row):
         return {"loss": f"{np.mean(row['train_loss']):.3g}", "val": f"{np.mean(row['val_loss']):.3g}"}
 
+    log = cli_log(args, {"fit": {"updates": args.bc.fit.eval_every}})
     t_train = time.perf_counter()
     try:
         state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
                                             meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                            desc=f"mlp {args.scene}")
+                                            desc=f"mlp {args.scene}", on_row=log.row)
     except KeyboardInterrupt:
         sys.exit(130)
     train_seconds = time.perf_counter() - t_train
@@ -103,6 +106,9 @@ def main(args: Args) -> dict:
     result = ckpt.evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
     fixed_env = make(args.scene, action_space="ee_delta", perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    log.rates(len(history), result)
+    log.rates(len(history), fixed, "eval_fixed")
+    log.close()
     result.update(
         policy="MLP",
         n_demos=demo_info["count"],

@@ -191,6 +191,7 @@ def run_resumable(
     postfix: Callable[[str, dict], dict] | None = None,
     desc: str = "train",
     max_to_keep: int = 3,
+    on_row: Callable[[int, str, dict], None] | None = None,
 ):
     """Run `stages` in order from `state`; -> (final state, history: list of per-chunk metric dicts).
 
@@ -198,6 +199,7 @@ def run_resumable(
     axis such as seeds) are kept in the history, which travels in the checkpoint's meta
     so the curves of a resumed run equal those of an uninterrupted one. `meta` identifies the run
     (config, scene, shapes): resuming from a checkpoint whose meta differs raises CheckpointError.
+    `on_row(chunks_done, stage, row)` sees each new row as it is made (mjxbench.logs.TrainLog.row).
     """
     if every < 1:
         raise ValueError(f"checkpoint every={every} chunks must be >= 1")
@@ -234,6 +236,8 @@ def run_resumable(
                 bar.update(1)
                 if postfix is not None:
                     bar.set_postfix(postfix(name, row), refresh=False)
+                if on_row is not None:
+                    on_row(done, name, row)
                 if done % every == 0 or done == total:
                     checkpoint(state, done)
             offset += n

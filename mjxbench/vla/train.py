@@ -192,10 +192,12 @@ def fit(
     meta: Mapping[str, Any],
     resume: bool = False,
     base=None,
+    on_row=None,
 ) -> TrainResult:
     """Train ``variant`` on normalised examples; checkpoints under ``directory`` (resumable).
 
     ``meta`` identifies the run: resuming from a checkpoint with other meta raises CheckpointError.
+    ``on_row`` is ``run_resumable``'s per-chunk hook (e.g. ``mjxbench.logs.TrainLog.row``).
     """
     state = init_train_state(variant, cfg, base)
     val = validation_subset(val_batch, cfg.val_examples)
@@ -224,6 +226,7 @@ def fit(
         every=cfg.checkpoint_every,
         postfix=postfix,
         desc=f"{variant.name} ({f'LoRA r={cfg.lora_rank}' if cfg.lora_rank else 'full'})",
+        on_row=on_row,
     )
     seconds = time.perf_counter() - t0
     rate = cfg.steps_per_chunk * (len(durations) - 1) / sum(durations[1:]) if len(durations) > 1 else None
