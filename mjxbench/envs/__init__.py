@@ -1,2 +1,2 @@
 from mjxbench.envs.controllers import EE_DELTA, JOINT_DELTA, ControllerConfig
-from mjxbench.envs.panel_env import OBS_KEYS, PanelEnv, State, make
+from mjxbench.envs.panel_env import OBS_KEYS, STATE_KEY, PanelEnv, State, make

@@ -30,6 +30,9 @@ from mjxbench.scenes.template import (
 )
 
 OBS_KEYS = ("force", "joints", "object", "ee", "target", "suction")
+# Brax's and MuJoCo Playground's network factories read one flat vector, `obs["state"]` by default
+# (`obs_key="state"`): the named parts above concatenated in this order, 6 + 2n + 7 + 7 + 7 + 2 wide.
+STATE_KEY = "state"
 
 
 @struct.dataclass
@@ -253,9 +256,11 @@ class PanelEnv(brax_base.Env):
         action = jnp.asarray(action)
         if self.action_space == ctl.JOINT_DELTA:
             if action.shape != () or not jnp.issubdtype(action.dtype, jnp.integer):
+                continuous = " Continuous-action trainers (Brax's PPO/SAC) need action_space='ee_delta'." * bool(
+                    jnp.issubdtype(action.dtype, jnp.floating))
                 raise ValueError(
                     f"joint_delta actions are scalar integer indices in [0, {self.num_actions}); got "
-                    f"shape {action.shape} dtype {action.dtype}. Batch with jax.vmap, not by shape."
+                    f"shape {action.shape} dtype {action.dtype}. Batch with jax.vmap, not by shape.{continuous}"
                 )
             if not isinstance(action, jax.core.Tracer) and not 0 <= int(action) < self.num_actions:
                 raise ValueError(
@@ -350,7 +355,7 @@ class PanelEnv(brax_base.Env):
             ]
         )
         target_pos, target_quat = self._target_pose(d)
-        return {
+        parts = {
             "force": force,
             "joints": jnp.concatenate([d.qpos[:n], d.qvel[:n]]),
             "object": jnp.concatenate([d.xpos[self._piece_body], d.xquat[self._piece_body]]),
@@ -360,6 +365,7 @@ class PanelEnv(brax_base.Env):
             "target": jnp.concatenate([target_pos, target_quat]),
             "suction": jnp.stack([info["suction_cmd"], info["attached"]]).astype(jnp.float32),
         }
+        return {**parts, STATE_KEY: jnp.concatenate([parts[k] for k in OBS_KEYS])}
 
     def ee_pose_error(self, obs, target_pos, target_quat) -> jnp.ndarray:
         """[dpos, drot] (world frame) from the cup's pose in `obs` to a target pose."""
