@@ -1,0 +1,1 @@
+"""Narrow shims that let third-party libraries run on the JAX version this project pins."""
