@@ -10,8 +10,9 @@ epsilon-greedy DQN in --dqn.num-envs vectorised MJX envs, seeds x --dqn.alphas r
 alpha whose greedy actions agree best with the held-out demonstrations is kept and its seeds are
 evaluated with the batched evaluator on test placements (perturbed and the fixed one). Writes
 <out>/result.json, <out>/curves.png, the policy artifact <out>/artifact (the first seed of the
-chosen alpha; `python experiments/evaluate.py --policy <out>/artifact`) and orbax checkpoints in
-<out>/checkpoints (every --checkpoint-every chunks, and on Ctrl-C or SIGTERM).
+chosen alpha; `python experiments/evaluate.py --policy <out>/artifact`), orbax checkpoints in
+<out>/checkpoints (every --checkpoint-every chunks, and on Ctrl-C or SIGTERM) and TensorBoard event
+files in <out>/tensorboard (--no-tensorboard: none).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
+from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -60,6 +62,7 @@ class Args:
     fixed_rollouts: int = 1  # at the fixed placement; a greedy policy there is deterministic
     eval_seed: int = 0  # seed of the test placement stream (disjoint from the demonstrations' by construction)
     checkpoint_every: int = 5  # chunks
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, online success, throughput, evaluation)
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
 
@@ -67,7 +70,7 @@ class Args:
 def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
     """What a checkpoint must match to be resumed by this run."""
     config = dataclasses.asdict(args)
-    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every"):
+    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard"):
         config.pop(key)  # evaluation and bookkeeping settings do not change the training state
     return {
         "trainer": "train_dqn",
@@ -119,12 +122,17 @@ def main(args: Args) -> dict:
         return {k: f"{v:.3g}" for k, v in shown.items()}
 
     meta = run_meta(args, demo_info, trainer, artifact_cfg)
+    c = args.dqn
+    log = cli_log(args, {"offline": {"updates": c.chunk},
+                         "online": {"env_steps": c.chunk * c.num_envs, "updates": c.chunk * c.updates_per_iteration}})
+    if hrl_curves is not None:
+        log.curves("subgoal", hrl_curves)
     t_train = time.perf_counter()
     # The deployed QParams' fields beside the weights, so any checkpoint exports to an artifact.
     constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
     state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
                                         resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                        desc=f"{args.agent} {args.scene}", constants=constants)
+                                        desc=f"{args.agent} {args.scene}", constants=constants, on_row=log.row)
     train_seconds = time.perf_counter() - t_train
 
     choice = select_alpha(args.dqn, history[-1]["val_accuracy"], len(seeds))
@@ -147,6 +155,9 @@ def main(args: Args) -> dict:
     random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
     fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
+    log.rates(len(history), result)
+    log.rates(len(history), fixed, "eval_fixed")
+    log.close()
 
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family=args.agent, params=per_run[0], config=artifact_cfg,
                                 env=env, seed=int(runs[0] % len(seeds)),

@@ -11,8 +11,9 @@ joint_delta gives exactly train_dqn.py's dataset. The demonstrated joint motion 
 (25-sample moving average, twice, within suction phases), split by episode into training and
 validation, and regressed by a 3-layer ReLU MLP (seeds vmapped); the policy executes its joint
 motion as Cartesian ee_delta actions. Writes <out>/result.json, <out>/curves.png, the policy
-artifact <out>/artifact (seed 0; `python experiments/evaluate.py --policy <out>/artifact`) and orbax
-checkpoints in <out>/checkpoints (also on Ctrl-C or SIGTERM).
+artifact <out>/artifact (seed 0; `python experiments/evaluate.py --policy <out>/artifact`), orbax
+checkpoints in <out>/checkpoints (also on Ctrl-C or SIGTERM) and TensorBoard event files in
+<out>/tensorboard (--no-tensorboard: none).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.eval.report import format_rate
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
+from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -56,6 +58,7 @@ class Args:
     fixed_rollouts: int = 1  # at the fixed placement; the MLP policy there is deterministic
     eval_seed: int = 0  # seed of the test placement stream (disjoint from the demonstrations' by construction)
     checkpoint_every: int = 5
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, throughput, evaluation)
     bc: BCConfig = BCConfig()
 
 
@@ -77,7 +80,7 @@ def main(args: Args) -> dict:
         "trainer": "train_mlp",
         "scene": args.scene,
         "config": {k: v for k, v in dataclasses.asdict(args).items()
-                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every")},
+                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard")},
         "demos": demo_info,
         "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
         "artifact": recipe("mlp", artifact_config(problem, args.bc.hidden), args.scene),
@@ -86,12 +89,13 @@ def main(args: Args) -> dict:
     def postfix(stage, row):
         return {"loss": f"{np.mean(row['train_loss']):.3g}", "val": f"{np.mean(row['val_loss']):.3g}"}
 
+    log = cli_log(args, {"fit": {"updates": args.bc.fit.eval_every}})
     t_train = time.perf_counter()
     # The deployed BCParams' fields beside the weights, so any checkpoint exports to an artifact.
     constants = {"obs_norm": problem.obs_norm, "dq_norm": problem.dq_norm}
     state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
                                         meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
-                                        desc=f"mlp {args.scene}", constants=constants)
+                                        desc=f"mlp {args.scene}", constants=constants, on_row=log.row)
     train_seconds = time.perf_counter() - t_train
     curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
     overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
@@ -111,6 +115,9 @@ def main(args: Args) -> dict:
                                 extra={"trainer": "train_mlp", "run": 0,
                                        "test": {"stream": stream("test", args.eval_seed), "n_rollouts": args.eval_rollouts,
                                                 **result["per_seed"][0]}})
+    log.rates(len(history), result)
+    log.rates(len(history), fixed, "eval_fixed")
+    log.close()
     result.update(
         policy="MLP",
         artifact=str(policy_path),

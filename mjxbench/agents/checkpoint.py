@@ -257,6 +257,7 @@ def run_resumable(
     desc: str = "train",
     max_to_keep: int = 3,
     constants=None,
+    on_row: Callable[[int, str, dict], None] | None = None,
 ):
     """Run `stages` in order from `state`; -> (final state, history: list of per-chunk metric dicts).
 
@@ -267,6 +268,8 @@ def run_resumable(
     `constants` (a pytree the chunks do not change, e.g. the normalisers a deployed policy needs)
     is stored in every checkpoint beside the state, so a checkpoint can be exported to a policy
     artifact on its own (`mjxbench.policies.export`).
+
+    `on_row(chunks_done, stage, row)` sees each new row as it is made (mjxbench.logs.TrainLog.row).
 
     Ctrl-C or SIGTERM at any moment saves the current state (unless the latest checkpoint
     already holds it), prints one line and raises `Interrupted`.
@@ -313,6 +316,8 @@ def run_resumable(
                     bar.update(1)
                     if postfix is not None:
                         bar.set_postfix(postfix(name, row), refresh=False)
+                    if on_row is not None:
+                        on_row(done, name, row)
                     if done % every == 0 or done == total:
                         checkpoint(state, done)
                         if guard.pending is not None:
