@@ -56,7 +56,8 @@ def to_episodes(env, outcome, traj, seeds):
 
         arrays = {
             "obs/force": obs["force"][:t], "obs/joints": obs["joints"][:t], "obs/object": obs["object"][:t],
-            "obs/ee": obs["ee"][:t], "action/joint_delta": np.asarray(traj["action"][b][:t]),
+            "obs/ee": obs["ee"][:t], "obs/suction": obs["suction"][:t], "obs/target": obs["target"][:t],
+            "action/joint_delta": np.asarray(traj["action"][b][:t]),
             "action/ee_delta": ee_delta_labels(env, nxt(obs["ee"]), nxt(obs["suction"][:, 0])),
             **{f"stage/{s}": np.asarray(traj["metrics"][s][b][:t]) > 0 for s in ("pickup", "place", "align")},
         }

@@ -3,9 +3,11 @@
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
+from mjxbench.demos import expert as ex
 from mjxbench.demos.collect import CollectConfig, Collector, joint_delta_labels
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs import make
@@ -14,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import collect_demos  # noqa: E402
 
 CFG = CollectConfig(batch_size=2, max_steps=100, image_size=16)
+NOISY = collect_demos.Args().expert  # the collection CLI's default: action noise and waypoint jitter
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +26,51 @@ def env():
 
 @pytest.fixture(scope="module")
 def episodes(env):
-    return list(Collector(env, config=CFG).episodes(2))
+    return list(Collector(env, ex.make_expert(env, NOISY), config=CFG).episodes(2))
+
+
+def _obs(ep, t):
+    return {k: ep[f"obs/{k}"][t] for k in ("force", "joints", "object", "ee", "target", "suction")}
+
+
+def test_expert_label_is_its_noiseless_intention(env, episodes):
+    """Pre-placing with a jittered waypoint and action noise: it executes a perturbed action, but
+    its label is what the expert without either would do from the same observation and phase."""
+    assert NOISY.action_noise > 0 and NOISY.waypoint_jitter > 0
+    noisy, clean = ex.make_expert(env, NOISY), ex.make_expert(env)
+    obs = _obs(episodes[0], int(np.argmax(episodes[0]["stage/pickup"])) + 5)  # lifted, on the way
+    carry = noisy.init(None, obs, jax.random.PRNGKey(0))._replace(
+        phase=np.int32(ex.PREPLACE), jitter=np.array([0.01, -0.01, 0.01], np.float32)
+    )
+    executed, after = jax.jit(noisy.apply)(None, obs, carry, jax.random.PRNGKey(1))
+    intended, _ = jax.jit(clean.apply)(None, obs, carry._replace(jitter=np.zeros(3, np.float32)), jax.random.PRNGKey(1))
+    np.testing.assert_allclose(after.label, intended, atol=1e-6)
+    assert np.abs(np.asarray(executed) - np.asarray(intended))[:6].max() > 0.01
+    assert ex.intended_action(after, executed) is after.label
+    assert ex.intended_action(None, executed) is executed  # other policies: the executed action
+
+
+def test_episodes_record_labels_not_executed_actions(env, episodes):
+    """Replaying the noisy expert through a stored episode's observations (same keys as the
+    collection) reproduces its executed actions; the store holds the labels, which differ."""
+    ep = episodes[0]
+    k_reset, k_init, k_run = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(CFG.seed), ep.seed), 3)
+    noisy = ex.make_expert(env, NOISY)
+    apply = jax.jit(noisy.apply)
+    carry = noisy.init(None, _obs(ep, 0), k_init)
+    keys = jax.random.split(k_run, CFG.max_steps)
+    executed, labels = [], []
+    for t in range(ep.length):
+        action, carry = apply(None, _obs(ep, t), carry, keys[t])
+        executed.append(np.asarray(action))
+        labels.append(np.asarray(carry.label))
+    np.testing.assert_allclose(ep["action/ee_delta"], np.stack(labels), atol=1e-5)
+    assert np.abs(ep["action/ee_delta"] - np.stack(executed)).max() > 0.05
+    # The suction state and target pose are recorded as the env observed them.
+    assert ep["obs/suction"].shape == (ep.length, 2) and ep["obs/target"].shape == (ep.length, 7)
+    attached = ep["obs/suction"][:, 1] > 0.5
+    assert not attached[0] and attached.any() and np.all(ep["obs/suction"][attached, 0] > 0.5)
+    np.testing.assert_allclose(ep["obs/target"], np.broadcast_to(ep["obs/target"][0], (ep.length, 7)), atol=1e-5)
 
 
 def test_episodes_hold_both_action_spaces_and_images(env, episodes):

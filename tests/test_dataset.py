@@ -37,6 +37,8 @@ def make_episode(
         "obs/joints": rng.normal(size=(t, 2 * N_JOINTS)).astype(np.float32),
         "obs/object": rng.normal(size=(t, 7)).astype(np.float32),
         "obs/ee": rng.normal(size=(t, 7)),  # float64 on purpose: stored as float32
+        "obs/suction": np.stack([np.arange(t) > t // 4, np.arange(t) > t // 3], 1).astype(np.float32),
+        "obs/target": rng.normal(size=(t, 7)).astype(np.float32),
         "action/joint_delta": rng.integers(0, 2 * N_JOINTS + 3, size=t),
         "action/ee_delta": rng.uniform(-1, 1, size=(t, 7)).astype(np.float32),
         "stage/pickup": np.arange(t) > t // 3,
@@ -294,6 +296,19 @@ def test_missing_and_schema_mismatched_files(tmp_path):
         Dataset(tmp_path / "nowhere")
 
 
+def test_store_of_an_older_schema_is_refused_with_the_fix(tmp_path):
+    with EpisodeWriter(tmp_path / "old", SCENE, CONFIG) as w:
+        w.write(make_episode(0, images=False))
+    meta = json.loads((tmp_path / "old" / "meta.json").read_text())
+    (tmp_path / "old" / "meta.json").write_text(json.dumps({**meta, "schema_version": 1}))
+    # Names what changed since v1 and how to get a readable store, for readers and writers alike.
+    want = r"schema_version 1, this code reads 2 \(since then: v2: obs/suction and obs/target.*re-collect"
+    with pytest.raises(EpisodeFileError, match=want):
+        Dataset(tmp_path / "old")
+    with pytest.raises(EpisodeFileError, match=want):
+        EpisodeWriter(tmp_path / "old", SCENE, CONFIG)
+
+
 def test_corrupt_index_line_names_line(tmp_path):
     _fresh(tmp_path, n=2)
     lines = (tmp_path / "index.jsonl").read_text().splitlines()
@@ -379,6 +394,13 @@ def test_export_lerobot_reads_back(store, tmp_path):
         np.asarray(cols["action"], np.float32),
         np.concatenate([e["action/ee_delta"] for e in episodes]),
     )
+    # The recorded suction state and target pose travel as their own columns.
+    assert feats["observation.suction"]["names"] == ["suction_cmd", "attached"]
+    assert feats["observation.target"]["shape"] == [7]
+    for col, key in (("observation.suction", "obs/suction"), ("observation.target", "obs/target")):
+        np.testing.assert_array_equal(
+            np.asarray(cols[col], np.float32), np.concatenate([e[key] for e in episodes])
+        )
 
     eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [e["episode_index"] for e in eps] == [0, 1, 2, 3, 4]

@@ -38,7 +38,6 @@ from typing import Any, NamedTuple
 import flashbax as fbx
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import optax
 
@@ -120,53 +119,19 @@ class DQNConfig:
 
 
 # -- rewards from recorded demonstrations ---------------------------------------------------------
-def target_pose(env) -> np.ndarray:
-    """(7,) world pose of the fixture's piece site at the nominal (unperturbed) target placement."""
-    p = env.perturbation
-    if any(p.target_xy) or p.target_yaw:
-        raise ValueError(
-            f"scene {env.task.name!r} perturbs the target (target_xy={p.target_xy}, target_yaw={p.target_yaw}); "
-            "stored demonstrations do not record the target pose, so their rewards cannot be recomputed. "
-            "Use a perturbation with a fixed target (e.g. 'paper' or 'none')."
-        )
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
-    mujoco.mj_forward(m, d)
-    site = m.site(f"{env.task.target.name}_piece_site").id
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, d.site_xmat[site])
-    return np.concatenate([d.site_xpos[site], quat]).astype(np.float32)
-
-
 def demo_distance(env, steps: DemoSteps) -> np.ndarray:
-    """(N,) the env's D after each demonstrated step, recomputed from the recorded observations.
+    """(N,) the env's D after each demonstrated step, from the recorded observations.
 
-    The store does not record whether the panel was held, so attachment is replayed with the
-    env's rule: held after step t iff the suction is commanded after it and the panel was held
-    before it or the cup touched the panel's top face (inside its outline, within
-    touch_distance above it) before it. `test_agents` checks the result against the env's D.
+    The episodes record whether the panel is held and where the target is after each step, so
+    this holds for perturbed targets too; `test_agents` checks it against the env's D.
     """
     half = np.asarray(env.task.piece.size, np.float32)
-    touch = env.task.tolerances.touch_distance
-
-    def frame(obs):
-        obj = obs[:, -7:]
-        return obj[:, :3], np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(obj[:, 3:])))
-
-    pos, rot = frame(steps.obs)
-    local = np.einsum("nji,nj->ni", rot, steps.ee[:, :3] - pos)  # cup in the panel frame
-    gap = local[:, 2] - half[2]
-    touching = (np.abs(local[:, 0]) <= half[0]) & (np.abs(local[:, 1]) <= half[1]) & (gap > -half[2]) & (gap < touch)
-    held = np.zeros(len(gap), bool)
-    for i in range(len(gap)):
-        before = held[i - 1] if i > 0 and steps.episode[i - 1] == steps.episode[i] else False
-        held[i] = steps.suction[i] > 0.5 and (before or touching[i])
-    next_pos, next_rot = frame(steps.next_obs)
-    top = next_pos + next_rot[:, :, 2] * half[2]
+    obj = steps.next_obs[:, -7:]
+    pos, rot = obj[:, :3], np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(obj[:, 3:])))
+    top = pos + rot[:, :, 2] * half[2]
     reach = np.linalg.norm(steps.next_ee[:, :3] - top, axis=1)
-    to_target = np.linalg.norm(next_pos - target_pose(env)[:3], axis=1)
-    return np.where(held, to_target, reach + to_target).astype(np.float32)
+    to_target = np.linalg.norm(pos - steps.target[:, :3], axis=1)
+    return np.where(steps.attached > 0.5, to_target, reach + to_target).astype(np.float32)
 
 
 # -- inputs: what each Q-network sees -------------------------------------------------------------

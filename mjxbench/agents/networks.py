@@ -35,13 +35,8 @@ def obs_features(obs: dict) -> jax.Array:
 
 
 def suction_command(episode) -> np.ndarray:
-    """(T,) suction command in force at each stored observation (off at reset).
-
-    Observation t sees the command of action t-1; both action spaces' labels carry it in
-    action/ee_delta's last column (the collector derives it from the recorded command).
-    """
-    after = episode["action/ee_delta"][:, SUCTION_COLUMN] > 0
-    return np.concatenate([[False], after[:-1]]).astype(np.float32)
+    """(T,) suction command in force at each stored observation (the episode's obs/suction)."""
+    return np.asarray(episode["obs/suction"][:, 0], np.float32)
 
 
 def episode_features(episode) -> np.ndarray:
@@ -62,7 +57,8 @@ class DemoSteps(NamedTuple):
 
     `dq` is the demonstrated joint motion q_{t+1} - q_t after the paper's filter (see
     `smoothed_motion`): the regression target of joint-space policies and the reference of the
-    joint-angle error. `phase` is 0 (pickup) until the suction command first switches on and 1
+    joint-angle error. `attached` and `target` are the recorded suction attachment and target
+    pose after the step (what the env's reward is computed from). `phase` is 0 (pickup) until the suction command first switches on and 1
     (installation) from then on; `grasp` is the cup pose at that moment and `placed` the panel's
     final pose, per step's episode (the two subgoals of the hierarchical agent).
     """
@@ -79,6 +75,8 @@ class DemoSteps(NamedTuple):
     next_phase: np.ndarray  # (N,)
     grasp: np.ndarray  # (N, 7)
     placed: np.ndarray  # (N, 7)
+    attached: np.ndarray  # (N,) the panel is held by the cup after the step (0/1)
+    target: np.ndarray  # (N, 7) target piece pose after the step
     episode: np.ndarray  # (N,) index of the step's episode in the input list
 
     @classmethod
@@ -92,7 +90,7 @@ class DemoSteps(NamedTuple):
                    dq=0.01 * normal(rows, n_joints), suction=np.zeros(rows, np.float32),
                    action=rng.integers(0, 2 * n_joints + 3, rows).astype(np.int32),
                    phase=np.zeros(rows, np.int32), next_phase=np.zeros(rows, np.int32), grasp=pose, placed=pose,
-                   episode=(np.arange(rows) % episodes).astype(np.int32))
+                   attached=np.zeros(rows, np.float32), target=pose, episode=(np.arange(rows) % episodes).astype(np.int32))
 
     @property
     def n_episodes(self) -> int:
@@ -178,6 +176,8 @@ def demo_steps(episodes: Sequence, smoothing=None) -> DemoSteps:
             next_phase=phase[1:],
             grasp=np.repeat(ee[first_on][None], steps, 0),
             placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], steps, 0),
+            attached=np.asarray(ep["obs/suction"][1:, 1], np.float32),
+            target=np.asarray(ep["obs/target"][1:], np.float32),
             episode=np.full(steps, i, np.int32),
         ))
     return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
@@ -200,8 +200,7 @@ def load_demos(env, path=None, n: int | None = None, seed: int = 0) -> tuple[lis
                              f"pass --scene {ds.scene} or another --demos store")
         if n is not None and n > len(ds):
             raise ValueError(f"asked for {n} demonstrations but {path} holds {len(ds)}; collect more or lower n")
-        keys = ("obs/force", "obs/joints", "obs/object", "obs/ee", "action/joint_delta", "action/ee_delta")
-        episodes = [ds.load(i, keys) for i in range(len(ds) if n is None else n)]
+        episodes = [ds.load(i, ()) for i in range(len(ds) if n is None else n)]  # the required fields, no images
         info = {"source": str(path), "action_space": ds.config.get("action_space")}
     else:
         if n is None or n < 2:

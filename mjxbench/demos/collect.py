@@ -4,7 +4,9 @@ Rollout i of a collection uses the key `fold_in(PRNGKey(seed), i)` (the evaluato
 collection is reproducible and resumable by index. Each episode holds the actions in both action
 spaces: the one the policy used, and the other derived from the recorded motion (joint_delta:
 the largest joint move quantised to +/-step, suction changes first; ee_delta: the cup's pose
-change scaled back to [-1, 1]).
+change scaled back to [-1, 1]). The policy's own action space records the expert's noiseless
+intention (`expert.intended_action`): its noise perturbs what is executed, for coverage, never
+the label. Episodes also store the suction state [command, attached] and the target pose.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxbench.demos.dataset import Episode
-from mjxbench.demos.expert import make_expert
+from mjxbench.demos.expert import intended_action, make_expert
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
@@ -82,7 +84,9 @@ class Collector:
         self.env, self.config, self.params = env, config, params
         self.policy = policy if policy is not None else make_expert(env)
         self.max_steps = int(config.max_steps or env.episode_steps)
-        rollout = make_rollout(env, self.policy, self.max_steps, record=True, observe=_image_observer(env, config))
+        rollout = make_rollout(
+            env, self.policy, self.max_steps, record=True, observe=_image_observer(env, config), label=intended_action
+        )
         self._run = jax.jit(jax.vmap(rollout, in_axes=(None, 0)))
 
     def batch(self, start: int) -> list[tuple[int, Episode | None]]:
@@ -102,7 +106,7 @@ class Collector:
         # Observations 0..length (the state after each step); past the scan's end the last repeats.
         after = lambda x: np.concatenate([x[t], x[min(length, self.max_steps - 1)][None]])  # noqa: E731
         joints_next, ee_next, suction_next = after(obs["joints"]), after(obs["ee"]), after(obs["suction"][:, 0])
-        action = take(traj["action"])[t]
+        action = take(traj["label"])[t]
         if env.action_space == ctl.EE_DELTA:
             ee_actions, joint_actions = action, joint_delta_labels(env, joints_next, suction_next)
         else:
@@ -112,6 +116,8 @@ class Collector:
             "obs/joints": obs["joints"][t],
             "obs/object": obs["object"][t],
             "obs/ee": obs["ee"][t],
+            "obs/suction": obs["suction"][t],
+            "obs/target": obs["target"][t],
             "action/joint_delta": joint_actions,
             "action/ee_delta": ee_actions,
             **{f"stage/{s}": take(traj["metrics"][s])[t] > 0 for s in ("pickup", "place", "align")},

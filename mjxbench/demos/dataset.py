@@ -38,7 +38,12 @@ from typing import Any
 import numpy as np
 
 FORMAT = "mjxbench-episodes"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# What each schema version changed, for the error that refuses an older store.
+_SCHEMA_CHANGES = {
+    2: "obs/suction and obs/target fields; action/ee_delta is the expert's noiseless intention, "
+    "no longer the noisy executed action",
+}
 META_FILE = "meta.json"
 INDEX_FILE = "index.jsonl"
 LOCK_FILE = ".lock"
@@ -64,8 +69,10 @@ FIELDS: Mapping[str, _Field] = MappingProxyType(
         "obs/joints": _Field("float", np.dtype(np.float32), ("J",)),  # [q, qdot]
         "obs/object": _Field("float", np.dtype(np.float32), (7,)),  # [pos, quat wxyz]
         "obs/ee": _Field("float", np.dtype(np.float32), (7,)),  # [pos, quat wxyz]
+        "obs/suction": _Field("float", np.dtype(np.float32), (2,)),  # [command in force, attached], 0/1
+        "obs/target": _Field("float", np.dtype(np.float32), (7,)),  # target piece pose [pos, quat wxyz]
         "action/joint_delta": _Field("int", np.dtype(np.int32), ()),  # discrete action index
-        "action/ee_delta": _Field("float", np.dtype(np.float32), (7,)),
+        "action/ee_delta": _Field("float", np.dtype(np.float32), (7,)),  # the label: intended, not executed
         "stage/pickup": _Field("bool", np.dtype(np.bool_), ()),
         "stage/place": _Field("bool", np.dtype(np.bool_), ()),
         "stage/align": _Field("bool", np.dtype(np.bool_), ()),
@@ -318,10 +325,7 @@ def _verified_meta(path: Path, z, expected_sha256: str | None) -> dict:
         )
     meta = json.loads(meta_json)
     if meta.get("schema_version") != SCHEMA_VERSION:
-        raise EpisodeFileError(
-            f"{path} has schema_version {meta.get('schema_version')!r}, this code reads "
-            f"{SCHEMA_VERSION}; convert or re-collect it"
-        )
+        raise EpisodeFileError(f"{path} {_version_mismatch(meta.get('schema_version'))}")
     if not isinstance(meta.get("array_sha256"), dict):
         raise EpisodeFileError(f"{path} does not match the episode schema: no array_sha256 table")
     return meta
@@ -384,11 +388,18 @@ def _read_meta(root: Path) -> dict:
     if meta.get("format") != FORMAT:
         raise EpisodeFileError(f"{path} is not an {FORMAT} store (format={meta.get('format')!r})")
     if meta.get("schema_version") != SCHEMA_VERSION:
-        raise EpisodeFileError(
-            f"{path} has schema_version {meta.get('schema_version')!r}, "
-            f"this code reads {SCHEMA_VERSION}"
-        )
+        raise EpisodeFileError(f"{path} {_version_mismatch(meta.get('schema_version'))}")
     return meta
+
+
+def _version_mismatch(version) -> str:
+    """The end of the error for a file or store of another schema version: what changed, the fix."""
+    changes = [f"v{v}: {c}" for v, c in sorted(_SCHEMA_CHANGES.items()) if isinstance(version, int) and v > version]
+    since = f" (since then: {'; '.join(changes)})" if changes else ""
+    return (
+        f"has schema_version {version!r}, this code reads {SCHEMA_VERSION}{since}; "
+        "re-collect it (e.g. experiments/collect_demos.py into a new directory)"
+    )
 
 
 def _shapes(episode: Episode) -> dict[str, list[int]]:

@@ -8,7 +8,10 @@ desired pose uses the grasp measured at attachment, so an off-centre grasp still
 
 It is a `Policy` (carry = phase and grasp), runs batched under vmap/scan, and drives either action
 space: ee_delta directly, joint_delta by quantising the IK step to one joint's +/-0.1 rad move.
-Optional noise (per-step action noise, per-episode waypoint jitter) gives datasets variety.
+Optional noise (per-step action noise, per-episode waypoint jitter) gives datasets variety. It
+perturbs only what is executed: the carry's `label` is the action the noiseless expert intends
+from the same observation and phase (no action noise, the un-jittered pre-place waypoint), which
+is what demonstrations record as the action label (mjxbench.demos.collect).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class ExpertCarry(NamedTuple):
     jitter: jax.Array
     q_cmd: jax.Array  # joint_delta: the servo targets this expert has commanded
     stuck: jax.Array  # joint_delta: no single 0.1 rad move brings the cup closer to the waypoint
+    label: jax.Array  # the last apply's noiseless intention (joint_delta: its action; no noise there)
 
 
 # Phase-completion tolerances: (approach pos, approach rot, lift pos, preplace pos, preplace rot,
@@ -94,9 +98,10 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
         gpos, gquat = default_grasp(obs)
         jitter = jax.random.uniform(key, (3,), minval=-1.0, maxval=1.0) * cfg.waypoint_jitter
         zero3 = jnp.zeros(3)
+        label = jnp.zeros(7) if env.action_space == ctl.EE_DELTA else jnp.zeros((), jnp.int32)
         return ExpertCarry(
             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), gpos, gquat, zero3, zero3, jitter,
-            obs["joints"][: env.n_joints], jnp.zeros((), bool),
+            obs["joints"][: env.n_joints], jnp.zeros((), bool), label,
         )
 
     coarse = env.action_space == ctl.JOINT_DELTA
@@ -105,7 +110,7 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
     )
 
     def plan(obs, carry: ExpertCarry):
-        """-> (desired cup pos, desired cup quat, suction command, next carry)."""
+        """-> (desired cup pos, its noiseless version, desired cup quat, suction command, next carry)."""
         piece_pos, piece_quat = obs["object"][:3], obs["object"][3:]
         target_pos, target_quat = obs["target"][:3], obs["target"][3:]
         ee_pos, ee_quat = obs["ee"][:3], obs["ee"][3:]
@@ -123,22 +128,26 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
         def cup_for_piece(pos, quat):
             return _frame_apply(pos, quat, carry.grasp_pos, carry.grasp_quat)
 
-        waypoints_pos = jnp.stack(
-            [
-                grasp_world_pos + cfg.hover * normal,
-                grasp_world_pos - press * normal,
-                carry.lift_pos,
-                cup_for_piece(target_pos + (cfg.preplace + 0.0) * approach + carry.jitter, target_quat)[0],
-                cup_for_piece(target_pos + cfg.place_clearance * approach, target_quat)[0],
-                ee_pos,
-                carry.retreat_pos,
-            ]
-        )
+        def waypoints(jitter):
+            return jnp.stack(
+                [
+                    grasp_world_pos + cfg.hover * normal,
+                    grasp_world_pos - press * normal,
+                    carry.lift_pos,
+                    cup_for_piece(target_pos + cfg.preplace * approach + jitter, target_quat)[0],
+                    cup_for_piece(target_pos + cfg.place_clearance * approach, target_quat)[0],
+                    ee_pos,
+                    carry.retreat_pos,
+                ]
+            )
+
+        waypoints_pos = waypoints(carry.jitter)
         place_quat = cup_for_piece(target_pos, target_quat)[1]
         waypoints_quat = jnp.stack(
             [grasp_world_quat, grasp_world_quat, ee_quat, place_quat, place_quat, ee_quat, ee_quat]
         )
         want_pos, want_quat = waypoints_pos[phase], waypoints_quat[phase]
+        clean_pos = waypoints(jnp.zeros(3))[phase]
         pos_err = jnp.linalg.norm(want_pos - ee_pos)
         rot_err = quat_angle(want_quat, ee_quat)
 
@@ -173,11 +182,12 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
             jitter=carry.jitter,
             q_cmd=carry.q_cmd,
             stuck=jnp.where(advance, False, carry.stuck),
+            label=carry.label,
         )
         face_gap = jnp.dot(ee_pos - piece_pos, normal) - half[2]
         suction = (phase == DESCEND) & (face_gap < suction_gap) | ((phase >= LIFT) & (phase <= PLACE))
         suction = suction | (attached & (phase == DESCEND))
-        return want_pos, want_quat, suction, new_carry
+        return want_pos, clean_pos, want_quat, suction, new_carry
 
     def ee_action(obs, want_pos, want_quat, suction):
         err = env.ee_pose_error(obs, want_pos, want_quat)
@@ -189,10 +199,11 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
     if env.action_space == ctl.EE_DELTA:
 
         def apply(params, obs, carry, key):
-            want_pos, want_quat, suction, carry = plan(obs, carry)
+            want_pos, clean_pos, want_quat, suction, carry = plan(obs, carry)
             action = ee_action(obs, want_pos, want_quat, suction)
             noise = cfg.action_noise * jax.random.normal(key, (7,)).at[6].set(0.0)
-            return jnp.clip(action + noise, -1.0, 1.0), carry
+            label = ee_action(obs, clean_pos, want_quat, suction)
+            return jnp.clip(action + noise, -1.0, 1.0), carry._replace(label=label)
 
     else:
         n = env.n_joints
@@ -206,7 +217,8 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
             Single joint moves cannot descend straight down (each also turns the cup), so ranking
             pairs of moves avoids the lattice's shallow local minima.
             """
-            want_pos, want_quat, suction, carry = plan(obs, carry)
+            # No action noise here; the waypoint jitter is part of the executed lattice plan.
+            want_pos, _, want_quat, suction, carry = plan(obs, carry)
             pairs = table[:, None, :] + table[None, :, :]
             candidates = jnp.clip(carry.q_cmd + pairs.reshape(-1, n), limits[:, 0], limits[:, 1])
             pos, quat = jax.vmap(env.site_pose_at)(candidates)
@@ -224,7 +236,13 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
             carry = carry._replace(
                 q_cmd=jnp.where(switch, carry.q_cmd, first),
                 stuck=~switch & (best == 0),
+                label=action.astype(jnp.int32),
             )
             return action.astype(jnp.int32), carry
 
     return Policy(init=init, apply=apply)
+
+
+def intended_action(carry, action: jax.Array) -> jax.Array:
+    """The action label of a step: the expert's noiseless intention, else the executed action."""
+    return carry.label if isinstance(carry, ExpertCarry) else action

@@ -10,8 +10,9 @@ only, so no lerobot/torch install is needed::
                           one row per episode: length, dataset_{from,to}_index, data/ and
                           videos/<key>/ chunk, file and timestamps, per-episode stats/
     data/chunk-000/file-000.parquet
-                          one row per frame: observation.state, action, timestamp,
-                          frame_index, episode_index, index, task_index
+                          one row per frame: observation.state, observation.suction
+                          ([command, attached]), observation.target (target pose), action,
+                          timestamp, frame_index, episode_index, index, task_index
     videos/observation.images.<cam>/chunk-000/file-000.mp4   all episodes back to back
 
 Everything goes in file 000 of chunk 000: LeRobot's file-size limits (100 MB data, 500 MB video)
@@ -57,8 +58,12 @@ _NAMES = {
     "obs/force": ["fx", "fy", "fz", "tx", "ty", "tz"],
     "obs/object": [f"object_{n}" for n in _POSE],
     "obs/ee": [f"ee_{n}" for n in _POSE],
+    "obs/suction": ["suction_cmd", "attached"],
+    "obs/target": [f"target_{n}" for n in _POSE],
     "action/ee_delta": ["dx", "dy", "dz", "drx", "dry", "drz", "suction"],
 }
+# Recorded states that learners must not have to derive: their own columns beside the state.
+_OWN_COLUMNS = {"obs/suction": "observation.suction", "obs/target": "observation.target"}
 
 
 def _check_action_key(key: str) -> None:
@@ -194,6 +199,7 @@ def _frame_columns(ep: Episode, ep_index: int, frame0: int, task_index: int, con
         "observation.state": np.concatenate(
             [ep[k].reshape(t, -1) for k in config.state_keys], axis=1
         ).astype(np.float32),
+        **{col: ep[k].astype(np.float32) for k, col in _OWN_COLUMNS.items()},
         "action": ep[config.action_key].astype(
             np.int64 if FIELDS[config.action_key].kind == "int" else np.float32
         ),
@@ -217,6 +223,10 @@ def _features(config: LeRobotExportConfig, n_joints: int, data: dict, image_shap
             "dtype": "float32",
             "shape": [len(state_names)],
             "names": state_names,
+        },
+        **{
+            col: {"dtype": "float32", "shape": [len(_NAMES[k])], "names": _NAMES[k]}
+            for k, col in _OWN_COLUMNS.items()
         },
         "action": action,
     }
@@ -307,6 +317,7 @@ def export_lerobot(
     data = {k: np.concatenate([c[k] for c in columns]) for k in columns[0]}
     types = {
         "observation.state": pa.float32(),
+        **{col: pa.float32() for col in _OWN_COLUMNS.values()},
         "timestamp": pa.float32(),
         "action": pa.int64() if data["action"].ndim == 1 else pa.float32(),
     }

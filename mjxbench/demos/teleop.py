@@ -371,7 +371,7 @@ class TeleopSession:
             joint_actions = joint_delta_labels(env, obs["joints"], obs["suction"][:, 0])
             ee_actions = actions
         arrays = {
-            **{f"obs/{k}": obs[k][:-1] for k in ("force", "joints", "object", "ee")},
+            **{f"obs/{k}": obs[k][:-1] for k in ("force", "joints", "object", "ee", "suction", "target")},
             "action/joint_delta": joint_actions,
             "action/ee_delta": ee_actions,
             **{f"stage/{s}": flags for s, flags in stages.items()},

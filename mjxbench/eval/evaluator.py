@@ -44,12 +44,13 @@ def rollout_keys(seed: int, indices: np.ndarray) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
 
 
-def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None):
+def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, label=None):
     """-> fn(params, key) -> per-rollout outcome dict, and with `record` the trajectory.
 
     The trajectory holds, per step, the observation the policy saw, its action, the metrics after
     the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
-    (e.g. camera images rendered from the MJX data).
+    (e.g. camera images rendered from the MJX data) and `label(carry, action)` if given (the
+    action label a demonstration records, e.g. the expert's noiseless intention).
     """
 
     def rollout(params, key):
@@ -72,6 +73,8 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
                 out = {"obs": state.obs, "action": action, "metrics": next_state.metrics, "valid": ~finished}
                 if observe is not None:
                     out["observed"] = observe(state)
+                if label is not None:
+                    out["label"] = label(carry, action)
             return (next_state, carry, length, finished | done_now), out
 
         init = (state, carry, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
