@@ -267,7 +267,7 @@ def load_frames(ds: Dataset, n: int | None = None, cfg: DataConfig = DataConfig(
     table = dict(zip(dict.fromkeys(texts), embed_instructions(list(dict.fromkeys(texts))), strict=True))
     parts = {k: [] for k in ("instruction", "ee", "suction", "action", "prev_action", "phase")}
     for p in tqdm(positions, desc=f"load demos {ds.path.name}", unit="ep", leave=False):
-        ep = ds.load(p, ["obs/ee", "obs/object", "action/ee_delta", "stage/pickup"])
+        ep = ds.load(p, ["obs/ee", "obs/suction", "obs/object", "action/ee_delta", "stage/pickup"])
         parts["instruction"].append(np.broadcast_to(table[texts[p]], (ep.length, table[texts[p]].shape[-1])))
         parts["ee"].append(ep["obs/ee"])
         parts["suction"].append(suction_command(ep))
