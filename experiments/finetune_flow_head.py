@@ -1,6 +1,6 @@
 """Train a VLA head (pi0 / pi0.5 / OpenVLA-style) on expert demos with images, evaluate it in MJX.
 
-    python experiments/finetune_flow_head.py                           # CPU smoke run, minutes
+    python experiments/finetune_flow_head.py                           # CPU default run that learns
     python experiments/finetune_flow_head.py --scene ground --variant pi05 --demos data/ground200 \
         --steps 20000 --eval-rollouts 50 --out runs/pi05_ground           # paper scale (GPU)
     python experiments/finetune_flow_head.py ... --resume               # continue a killed run
@@ -48,21 +48,30 @@ from collect_demos import Args as CollectArgs  # noqa: E402
 from collect_demos import collect_to_store  # noqa: E402
 
 LABELS = {"pi0": "pi0", "pi05": "pi0.5", "openvla": "OpenVLA"}
+HORIZON = 10  # the default run's chunk length (see Head)
 
 
 @dataclasses.dataclass(frozen=True)
 class Head:
-    """Head-size overrides (None: the variant's default, ~1M parameters, horizon 50 / 1)."""
+    """Head-size overrides (None: the variant's default, ~1M parameters, horizon 50 / 1).
 
-    horizon: int | None = None
+    The chunk defaults to HORIZON steps for pi0/pi05 (openvla predicts one): on 10 demos and a
+    CPU budget a 50-step chunk does not learn (issue 13); pass --head.horizon 50 for openpi's.
+    """
+
+    horizon: int | None = None  # None: HORIZON for the chunked variants
     width: int | None = None
     depth: int | None = None
     num_heads: int | None = None
     mlp_dim: int | None = None
     num_steps: int | None = None  # Euler steps per chunk at inference
 
-    def overrides(self) -> dict:
+    def explicit(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    def overrides(self, variant: str) -> dict:
+        """make_variant overrides: the explicit ones over the default run's chunk length."""
+        return ({"horizon": HORIZON} if variant != "openvla" else {}) | self.explicit()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,11 +128,11 @@ def build_variant(args: Args):
                 f"--lora-rank {args.train.lora_rank} trains adapters on a frozen, already trained head: "
                 "pass --from CHECKPOINT (a head trained on another scene), or drop --lora-rank"
             )
-        variant = make_variant(args.variant, state_dim=vdata.STATE_DIM, **args.head.overrides())
+        variant = make_variant(args.variant, state_dim=vdata.STATE_DIM, **args.head.overrides(args.variant))
         return variant, None, None, replan
-    if args.head.overrides():
+    if args.head.explicit():
         raise ValueError(
-            f"--head.* {args.head.overrides()} conflicts with --from: the head's shape comes from "
+            f"--head.* {args.head.explicit()} conflicts with --from: the head's shape comes from "
             f"{args.from_}; drop the --head flags"
         )
     variant, head, meta = restore_policy(args.from_, expect_variant=args.variant)

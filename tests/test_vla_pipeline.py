@@ -186,3 +186,15 @@ def test_clear_errors(tmp_path, episodes, env, trained):
     policy = make_vla_policy(make_variant("pi0", **TINY), 4, image_sizes={"agent": SIZE, "wrist": SIZE})
     with pytest.raises(ValueError, match=r"no 'images/agent'.*VisionEnv\(env, image_size=32"):
         policy.apply({}, {"ee": np.zeros(7), "suction": np.zeros(2)}, {"step": 0}, None)
+
+
+def test_default_run_chunks_and_head_flags():
+    """The default run's chunk length applies to the chunked heads only, and an explicit head
+    flag (not the default) conflicts with --from."""
+    fh = finetune_flow_head
+    variant, *_ = fh.build_variant(fh.Args())
+    assert variant.config.horizon == fh.HORIZON
+    assert fh.build_variant(fh.Args(variant="openvla"))[0].config.horizon == 1
+    assert fh.build_variant(fh.Args(head=fh.Head(horizon=50)))[0].config.horizon == 50
+    with pytest.raises(ValueError, match=r"--head.* \{'width': 64\} conflicts with --from"):
+        fh.build_variant(fh.Args(from_=Path("/nonexistent"), head=fh.Head(width=64)))

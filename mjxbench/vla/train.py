@@ -31,10 +31,12 @@ from mjxbench.vla.lora import lora_init, lora_merge, trunk_targets
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 400
+    # The defaults learn the desk task from 10 demos on CPU (issue 13: pickup 100% [72, 100] on 10
+    # test placements); 400 steps at 3e-4 left the flow loss at 0.31 and 0% pickup.
+    steps: int = 1000
     batch_size: int = 32
-    learning_rate: float = 3e-4  # peak, after linear warmup; cosine decay to final_lr_fraction
-    warmup_steps: int = 40
+    learning_rate: float = 1e-3  # peak, after linear warmup; cosine decay to final_lr_fraction
+    warmup_steps: int = 50
     final_lr_fraction: float = 0.1
     weight_decay: float = 1e-4
     grad_clip: float = 1.0  # global norm
