@@ -31,8 +31,9 @@ from mjxbench.vla.lora import lora_init, lora_merge, trunk_targets
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    # The defaults learn the desk task from 10 demos on CPU (issue 13: pickup 100% [72, 100] on 10
-    # test placements); 400 steps at 3e-4 left the flow loss at 0.31 and 0% pickup.
+    # The defaults learn the desk task from 10 clean-label demos with a 10-step chunk on CPU
+    # (issue 13: pickup 100% [72, 100] on 10 test placements); 400 steps at 3e-4 (with noisy
+    # labels and a 50-step chunk) left the flow loss at 0.31 and 0% pickup.
     steps: int = 1000
     batch_size: int = 32
     learning_rate: float = 1e-3  # peak, after linear warmup; cosine decay to final_lr_fraction
