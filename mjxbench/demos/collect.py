@@ -5,7 +5,9 @@ mjxbench.envs.placements: never one of the evaluator's test placements), so a co
 reproducible and resumable by index. Each episode holds the actions in both action
 spaces: the one the policy used, and the other derived from the recorded motion (joint_delta:
 the largest joint move quantised to +/-step, suction changes first; ee_delta: the cup's pose
-change scaled back to [-1, 1]).
+change scaled back to [-1, 1]). The policy's own action space records the expert's noiseless
+intention (`expert.intended_action`): its noise perturbs what is executed, for coverage, never
+the label. Episodes also store the suction state [command, attached] and the target pose.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxbench.demos.dataset import Episode
-from mjxbench.demos.expert import make_expert
+from mjxbench.demos.expert import intended_action, make_expert
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.placements import check_purpose, stream
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
@@ -87,7 +89,9 @@ class Collector:
         self.env, self.config, self.params = env, config, params
         self.policy = policy if policy is not None else make_expert(env)
         self.max_steps = int(config.max_steps or env.episode_steps)
-        rollout = make_rollout(env, self.policy, self.max_steps, record=True, observe=_image_observer(env, config))
+        rollout = make_rollout(
+            env, self.policy, self.max_steps, record=True, observe=_image_observer(env, config), label=intended_action
+        )
         # Rollouts are split across local devices (both CPU cores) when they divide the batch.
         check_cpu_batch(config.batch_size, devices_for(config.batch_size), "CollectConfig.batch_size")
         sharding = batch_sharding(devices_for(config.batch_size))
@@ -110,7 +114,7 @@ class Collector:
         # Observations 0..length (the state after each step); past the scan's end the last repeats.
         after = lambda x: np.concatenate([x[t], x[min(length, self.max_steps - 1)][None]])  # noqa: E731
         joints_next, ee_next, suction_next = after(obs["joints"]), after(obs["ee"]), after(obs["suction"][:, 0])
-        action = take(traj["action"])[t]
+        action = take(traj["label"])[t]
         if env.action_space == ctl.EE_DELTA:
             ee_actions, joint_actions = action, joint_delta_labels(env, joints_next, suction_next)
         else:
@@ -120,6 +124,8 @@ class Collector:
             "obs/joints": obs["joints"][t],
             "obs/object": obs["object"][t],
             "obs/ee": obs["ee"][t],
+            "obs/suction": obs["suction"][t],
+            "obs/target": obs["target"][t],
             "action/joint_delta": joint_actions,
             "action/ee_delta": ee_actions,
             **{f"stage/{s}": take(traj["metrics"][s])[t] > 0 for s in ("pickup", "place", "align")},

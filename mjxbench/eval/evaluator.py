@@ -52,12 +52,14 @@ def rollout_keys(seed: int, indices: np.ndarray, purpose: str = "test") -> jax.A
     return placement_keys(purpose, seed, indices)
 
 
-def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, chunk_steps=None):
+def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, label=None,
+                 chunk_steps=None):
     """-> fn(params, key) -> per-rollout outcome dict, and with `record` the trajectory.
 
     The trajectory holds, per step, the observation the policy saw, its action, the metrics after
     the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
-    (e.g. camera images rendered from the MJX data).
+    (e.g. camera images rendered from the MJX data) and `label(carry, action)` if given (the
+    action label a demonstration records, e.g. the expert's noiseless intention).
 
     Without `record`, `chunk_steps` runs the episode in chunks of that many steps inside a
     `lax.while_loop` that stops once the rollout has finished; under `vmap` the loop runs until
@@ -86,6 +88,8 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
                 out = {"obs": state.obs, "action": action, "metrics": next_state.metrics, "valid": ~finished}
                 if observe is not None:
                     out["observed"] = observe(state)
+                if label is not None:
+                    out["label"] = label(carry, action)
             return (next_state, carry, length, finished | done_now), out
 
         k_reset, k_init, k_run = jax.random.split(key, 3)
