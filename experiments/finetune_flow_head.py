@@ -55,8 +55,9 @@ HORIZON = 10  # the default run's chunk length (see Head)
 class Head:
     """Head-size overrides (None: the variant's default, ~1M parameters, horizon 50 / 1).
 
-    The chunk defaults to HORIZON steps for pi0/pi05 (openvla predicts one): on 10 demos and a
-    CPU budget a 50-step chunk does not learn (issue 13); pass --head.horizon 50 for openpi's.
+    The chunk defaults to HORIZON steps for pi0/pi05 (openvla predicts one): a 50-step chunk
+    costs ~5x the time per training step on CPU (issue 13: 29.5 vs ~6 s per 25 steps at the same
+    load), too slow for the default run; pass --head.horizon 50 for openpi's.
     """
 
     horizon: int | None = None  # None: HORIZON for the chunked variants
