@@ -56,8 +56,8 @@ class Head:
     """Head-size overrides (None: the variant's default, ~1M parameters, horizon 50 / 1).
 
     The chunk defaults to HORIZON steps for pi0/pi05 (openvla predicts one): a 50-step chunk
-    costs ~5x the time per training step on CPU (issue 13: 29.5 vs ~6 s per 25 steps at the same
-    load), too slow for the default run; pass --head.horizon 50 for openpi's.
+    costs ~3x the time per training step on CPU (issue 13: 26.6 vs 7.8 s per 25 steps, run side
+    by side), too slow for the default run; pass --head.horizon 50 for openpi's.
     """
 
     horizon: int | None = None  # None: HORIZON for the chunked variants
