@@ -2,12 +2,11 @@
 
 `import mjxbench` makes one XLA:CPU device per core (see `mjxbench._xla`), since XLA:CPU runs
 MJX's small kernels on one thread per program; a batch split across the devices uses every core.
-Each element is computed exactly as under a plain vmap, so results do not depend on the split.
+Each element is computed as under a plain vmap (to float rounding: XLA vectorises a smaller
+per-device batch differently), so results do not depend on the split.
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -27,18 +26,6 @@ def devices_for(batch: int, devices: int | None = None) -> int:
 def batch_sharding(n_devices: int) -> NamedSharding:
     """Leading axis split over the first `n_devices` local devices."""
     return NamedSharding(Mesh(np.array(jax.local_devices()[:n_devices]), (AXIS,)), PartitionSpec(AXIS))
-
-
-def vmap_split(fn: Callable, batch: int) -> Callable:
-    """`jax.vmap(fn)` whose batch (every argument's and result's leading axis) is split across
-    local devices, for use inside a larger jitted program; the rest of that program is
-    replicated on each device."""
-    n = devices_for(batch)
-    if n == 1:
-        return jax.vmap(fn)
-    mesh = batch_sharding(n).mesh
-    return jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(AXIS),
-                         check_vma=False)
 
 
 # XLA:CPU (jaxlib 0.10.2) never finishes a vmapped MJX step at 512 or more envs per device: after

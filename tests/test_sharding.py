@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mjxbench.envs import make
-from mjxbench.sharding import devices_for, vmap_split
+from mjxbench.sharding import batch_sharding, devices_for
 
 
 def test_devices_for_divides_the_batch():
@@ -15,17 +15,18 @@ def test_devices_for_divides_the_batch():
     assert devices_for(4) == 2 and devices_for(3) == 1 and devices_for(1) == 1 and devices_for(4, devices=1) == 1
 
 
-def test_split_env_step_matches_vmap():
+def test_split_env_step_matches_one_device():
     env = make("desk", perturbation="paper")
     batch = 2
     keys = jax.random.split(jax.random.PRNGKey(3), batch)
     action = jnp.zeros((batch, 7)).at[:, 2].set(-0.5).at[:, 0].set(0.3)
 
-    def run(reset, step):
-        return jax.jit(lambda k: step(reset(k), action))(keys)
+    def run(**shardings):
+        return jax.jit(lambda k: jax.vmap(env.step)(jax.vmap(env.reset)(k), action), **shardings)(keys)
 
-    split = run(vmap_split(env.reset, batch), vmap_split(env.step, batch))
-    plain = run(jax.vmap(env.reset), jax.vmap(env.step))
+    sharding = batch_sharding(2)
+    split = run(in_shardings=sharding, out_shardings=sharding)
+    plain = run()
     assert len(split.data.qpos.sharding.device_set) == 2
     # XLA vectorises a per-device batch of 1 differently from a batch of 2, so floats agree to
     # rounding (solver internals further from it); the state an agent sees must agree closely.

@@ -46,7 +46,7 @@ from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_featur
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.policies import Policy, stateless
-from mjxbench.sharding import check_cpu_batch, devices_for, vmap_split
+from mjxbench.sharding import check_cpu_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -379,17 +379,14 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         frac = jnp.clip(1.0 - iterations / max(config.eps_decay, 1), 0.0, 1.0)
         return config.eps_end + (config.eps_start - config.eps_end) * frac
 
-    # The envs are split across local devices (both CPU cores; several GPUs); the network work
-    # is small beside the physics and runs replicated.
-    env_reset, env_step = vmap_split(env.reset, config.num_envs), vmap_split(env.step, config.num_envs)
     if config.online_iterations:
-        check_cpu_batch(config.num_envs, devices_for(config.num_envs), "DQNConfig.num_envs")
+        check_cpu_batch(config.num_envs, 1, "DQNConfig.num_envs")
 
     def online_iteration(state: DQNState, demo):
         key, k_obs, k_eps, k_rand, k_act, k_exec, k_reset, k_demo, k_replay = jax.random.split(state.key, 9)
         n_env = config.num_envs
         # Auto-reset at the start of an iteration: envs whose episode ended last time start anew.
-        fresh = env_reset(jax.random.split(k_reset, n_env))
+        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, n_env))
         ended = state.env.done > 0
         current = jax.tree_util.tree_map(
             lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)
@@ -405,7 +402,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         if noise.enabled:
             slip = jax.random.uniform(k_act, (n_env,)) < noise.action_prob
             executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
-        nxt = env_step(current, executed)
+        nxt = jax.vmap(env.step)(current, executed)
         next_feats = jax.vmap(obs_features)(nxt.obs)
         next_head, next_inputs = jax.vmap(lambda f: encoder.encode(consts, f))(next_feats)
         items = {"inputs": inputs, "next_inputs": next_inputs, "action": action, "distance": nxt.metrics["distance"],
