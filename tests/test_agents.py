@@ -24,7 +24,7 @@ from mjxbench.eval.evaluator import make_rollout, rollout_keys
 from mjxbench.policies import Policy
 
 STEPS = 70  # the joint_delta expert has the panel lifted by ~45 steps
-N_DEMOS, N_EVAL = 6, 8
+N_DEMOS, N_EVAL = 8, 8
 CONFIG = dqn.DQNConfig(alphas=(1.0,), offline_updates=600, chunk=100, num_envs=2, batch_size=64, buffer_size=256,
                        eps_decay=10)
 ONLINE = dataclasses.replace(CONFIG, chunk=2, online_iterations=4)
