@@ -65,11 +65,13 @@ def test_contact_normal_forces_match_mjx_contact_force(driver, expert_run):
     """The one-gather normal forces equal MJX's per-contact `contact_force` on a loaded state."""
     from mujoco.mjx._src.support import contact_force
 
+    from mjxbench.envs._mjx import contacts
+
     from mjxbench.envs.panel_env import _contact_normal_forces
 
     d = jax.tree_util.tree_map(lambda x: x[0], expert_run[-1].data)
     model = driver.env.mjx_model
-    expected = np.array([contact_force(model, d, i)[0] for i in range(d._impl.contact.dim.shape[0])])
+    expected = np.array([contact_force(model, d, i)[0] for i in range(contacts(d).dim.shape[0])])
     assert expected.max() > 1.0  # the installed piece rests on the target
     np.testing.assert_allclose(np.asarray(_contact_normal_forces(model, d)), expected, rtol=1e-6, atol=1e-6)
 

@@ -13,9 +13,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs import base as brax_base
-from flax import struct
-from mujoco import mjx
+
+from mjxbench.envs._mjx import contacts, efc_force, mjx  # before brax, which imports MJX too
+
+from brax.envs import base as brax_base  # noqa: E402
+from flax import struct  # noqa: E402
 
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs import success
@@ -347,7 +349,7 @@ class PanelEnv(brax_base.Env):
 
     def installation_force(self, model: mjx.Model, d: mjx.Data) -> jnp.ndarray:
         """Total normal force (N) between the piece and the target fixture at this instant."""
-        contact = d._impl.contact
+        contact = contacts(d)
         g1, g2 = contact.geom1, contact.geom2
         piece_target = ((g1 == self._piece_geom) & jnp.isin(g2, self._target_geoms)) | (
             (g2 == self._piece_geom) & jnp.isin(g1, self._target_geoms)
@@ -388,7 +390,7 @@ def _contact_normal_forces(model: mjx.Model, d: mjx.Data) -> jnp.ndarray:
     MJX's efc layout is static (numpy addresses), so one gather reads every slot's rows; calling
     contact_force slot by slot traced a separate slice-and-scatter per contact into the step.
     """
-    contact = d._impl.contact
+    contact = contacts(d)
     adr, dim = np.asarray(contact.efc_address), np.asarray(contact.dim)
     # Pyramidal cones: the normal force is the sum of a contact's 2(dim-1) pyramid rows (1 if
     # frictionless); elliptic cones keep it in the first row.
@@ -397,9 +399,9 @@ def _contact_normal_forces(model: mjx.Model, d: mjx.Data) -> jnp.ndarray:
     offsets = np.arange(max(int(rows.max(initial=1)), 1))
     index = np.maximum(adr, 0)[:, None] + offsets[None]
     valid = (offsets[None] < rows[:, None]) & (adr[:, None] >= 0)
-    efc_force = d._impl.efc_force
-    index = np.minimum(index, max(efc_force.shape[0] - 1, 0))
-    return jnp.sum(jnp.where(valid, efc_force[index], 0.0), axis=1)
+    forces = efc_force(d)
+    index = np.minimum(index, max(forces.shape[0] - 1, 0))
+    return jnp.sum(jnp.where(valid, forces[index], 0.0), axis=1)
 
 
 def make(
