@@ -47,11 +47,11 @@ def _sdh(a, d, alpha, theta):
 def _dh_flange(scene, q):
     if scene == "desk":
         t = np.eye(4)
-        for (a, d, alpha), theta in zip(PANDA_MDH, list(q) + [0.0]):
+        for (a, d, alpha), theta in zip(PANDA_MDH, list(q) + [0.0], strict=False):
             t = t @ _mdh(a, d, alpha, theta)
         return t
     t = np.eye(4)
-    for (a, d, alpha), theta in zip(UR5E_SDH, q):
+    for (a, d, alpha), theta in zip(UR5E_SDH, q, strict=False):
         t = t @ _sdh(a, d, alpha, theta)
     return t
 

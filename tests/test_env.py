@@ -150,7 +150,7 @@ def test_mjx_matches_c_mujoco(driver):
     state = driver.reset(driver.keys(11))
     qpos0 = np.asarray(state.data.qpos[0])
     mjx_qpos, targets = [], []
-    for t in range(10):
+    for _ in range(10):
         a = jnp.zeros((BATCH, 7)).at[:, 0].set(0.5).at[:, 2].set(-0.3).at[:, 3].set(0.2)
         state = driver.step(state, a)
         mjx_qpos.append(np.asarray(state.data.qpos[0]))

@@ -145,7 +145,7 @@ def test_render_report_sections(files, tmp_path):
 def test_plots_are_non_empty_pngs(files, tmp_path):
     sweep = []
     for policy, rates in (("vla-flow", (0.3, 0.6, 0.9)), ("mlp", (0.1, 0.3, 0.5))):
-        for n_demos, rate in zip((10, 50, 200), rates):
+        for n_demos, rate in zip((10, 50, 200), rates, strict=False):
             sweep.append(dict(VLA, policy=policy, n_demos=n_demos, pickup=stage(rate, rate - 0.1, rate + 0.08)))
     # Two training seeds at one point are pooled with a bootstrap interval.
     sweep.append(dict(sweep[0], pickup=stage(0.36, 0.24, 0.5)))

@@ -197,10 +197,10 @@ def plot_demo_sweep(results: Sequence[Result], path: str | os.PathLike) -> pathl
     all_n = sorted({n for points in series.values() for n in points})
     fig = Figure(figsize=(4.2 * len(stages), 3.6))
     axes = np.atleast_1d(fig.subplots(1, len(stages), sharey=True))
-    for ax, stage in zip(axes, stages):
+    for ax, stage in zip(axes, stages, strict=False):
         for (policy, scene), points in series.items():
             xs = sorted(points)
-            ys, los, his = zip(*(_pooled(points[n], stage) for n in xs))
+            ys, los, his = zip(*(_pooled(points[n], stage) for n in xs), strict=False)
             label = policy + (f" ({scene})" if with_scene else "")
             (line,) = ax.plot(xs, 100 * np.array(ys), marker="o", label=label)
             ax.fill_between(xs, 100 * np.array(los), 100 * np.array(his), color=line.get_color(), alpha=0.2)

@@ -51,7 +51,7 @@ class ArmSpec:
             raise ValueError(
                 f"ArmSpec {self.name!r}: convention={self.convention!r}; use 'modified' or 'standard'."
             )
-        for i, (q, (lo, hi)) in enumerate(zip(self.home_qpos, self.joint_limits)):
+        for i, (q, (lo, hi)) in enumerate(zip(self.home_qpos, self.joint_limits, strict=False)):
             if not lo <= q <= hi:
                 raise ValueError(
                     f"ArmSpec {self.name!r}: home_qpos[{i}]={q} is outside its limits [{lo}, {hi}]."
@@ -134,7 +134,7 @@ def build_arm(parent: ET.Element, arm: ArmSpec, tool: ET.Element | None = None) 
     next_offsets = [p[:3, 3] for p in pre[1:]] + [flange[:3, 3]]
     body = parent
     for i, (frame, offset, (lo, hi), mass) in enumerate(
-        zip(pre, next_offsets, arm.joint_limits, arm.link_masses)
+        zip(pre, next_offsets, arm.joint_limits, arm.link_masses, strict=False)
     ):
         body = ET.SubElement(
             body,
@@ -192,7 +192,7 @@ def build_arm(parent: ET.Element, arm: ArmSpec, tool: ET.Element | None = None) 
 def actuator_elements(root: ET.Element, arm: ArmSpec) -> None:
     """Position servos on every joint; kv = 0.04 kp gives a ~40 ms tracking lag, under one 20 Hz step."""
     actuators = ET.SubElement(root, "actuator")
-    for i, ((lo, hi), kp) in enumerate(zip(arm.joint_limits, arm.kp)):
+    for i, ((lo, hi), kp) in enumerate(zip(arm.joint_limits, arm.kp, strict=False)):
         ET.SubElement(
             actuators,
             "position",

@@ -103,7 +103,7 @@ class PerturbationConfig:
                 )
 
     @classmethod
-    def none(cls) -> "PerturbationConfig":
+    def none(cls) -> PerturbationConfig:
         return cls(piece_xy=(0.0, 0.0), piece_yaw=0.0)
 
 
