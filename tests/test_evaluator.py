@@ -60,6 +60,14 @@ def test_expert_succeeds_and_baselines_do_not(evaluator):
         assert r["place"]["ci"][0] == 0.0 and 0.0 < r["place"]["ci"][1] < 0.5
 
 
+def test_params_committed_to_one_device_evaluate_alike(evaluator):
+    # Params restored from a checkpoint arrive committed to a single device.
+    assert jax.local_device_count() >= 2
+    committed = jax.device_put(jnp.int32(EXPERT), jax.local_devices()[-1])
+    np.testing.assert_array_equal(evaluator.evaluate(committed)["per_rollout"]["place"],
+                                  evaluator.evaluate(jnp.int32(EXPERT))["per_rollout"]["place"])
+
+
 def test_known_subset_gives_its_rate(env, evaluator):
     keys = rollout_keys(0, np.arange(N))
     # The evaluator's own key split: reset uses the first of three.

@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from mjxbench.envs.placements import check_purpose, placement_keys, stream
 from mjxbench.eval.stats import rate_with_ci
@@ -151,11 +152,14 @@ class Evaluator:
         batched = jax.vmap(rollout, in_axes=(None, 0))
         sharding = batch_sharding(n_dev)
         self.mesh = sharding.mesh
-        self._run = jax.jit(batched, in_shardings=(None, sharding), out_shardings=sharding)
+        self._replicated = NamedSharding(sharding.mesh, PartitionSpec())
+        self._run = jax.jit(batched, in_shardings=(self._replicated, sharding), out_shardings=sharding)
         self.compile_seconds: float | None = None
 
     def outcomes(self, params) -> dict[str, np.ndarray]:
         n = self.config.n_rollouts
+        # Params restored from a checkpoint are committed to one device; every device needs a copy.
+        params = jax.device_put(params, self._replicated)
         parts = []
         for start in range(0, n, self.chunk):
             idx = np.arange(start, start + self.chunk)
