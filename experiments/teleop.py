@@ -33,7 +33,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.teleop import JointSliderInterface, KeyboardEEInterface, TeleopSession, key_name
 from mjxbench.envs import make
-from mjxbench.scenes.template import get_task
+from mjxbench.scenes.registry import get_task
 
 ONE_SHOT = ("enter", "backspace", "escape")
 # Auto-repeat sends a held key again every ~30 ms after ~0.3-0.5 s: events of a toggle key closer

@@ -2,6 +2,9 @@
 
 import dataclasses
 import math
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +13,7 @@ import pytest
 
 from mjxbench.envs import make
 from mjxbench.scenes import UR5E, Box, Camera, Fixture, InstallationTask, Piece, register_task
-from mjxbench.scenes.template import registered_tasks
+from mjxbench.scenes.registry import registered_tasks
 
 # A ceiling tile lifted off a cart and pushed up into a grid opening overhead: the tile turns over
 # so the face the cup holds points down, and it is installed from below along +z.
@@ -81,3 +84,19 @@ def test_third_task_steps_with_discrete_actions(ceiling_env):
     np.testing.assert_allclose(target[:3], [0.45, 0.3, 0.75], atol=1e-5)
     assert env.num_actions == 1 + 2 * 6 + 2
     assert np.all(np.asarray(state.metrics["pickup"]) == 0)
+
+
+def test_user_registration_of_a_builtin_name_before_first_use_stays():
+    # A fresh interpreter, where nothing has looked a task up yet.
+    code = (
+        "import dataclasses, sys\n"
+        f"sys.path.insert(0, {str(pathlib.Path(__file__).parent)!r})\n"
+        "from test_template import CEILING\n"
+        "from mjxbench.envs import make\n"
+        "from mjxbench.scenes import register_task, registered_tasks\n"
+        "register_task(dataclasses.replace(CEILING, name='desk'), overwrite=True)\n"
+        "env = make('desk', action_space='joint_delta')\n"
+        "assert env.task.instruction == CEILING.instruction, env.task.instruction\n"
+        "assert {'desk', 'ground'} <= set(registered_tasks())\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)

@@ -28,8 +28,8 @@ from mjxbench.scenes.template import (
     PerturbationConfig,
     _site_world_pose,
     compile_task,
-    get_task,
 )
+from mjxbench.scenes.registry import get_task
 
 OBS_KEYS = ("force", "joints", "object", "ee", "target", "suction")
 # Brax's and MuJoCo Playground's network factories read one flat vector, `obs["state"]` by default

@@ -10,7 +10,5 @@ from mjxbench.scenes.template import (
     Tolerances,
     build_mjcf,
     compile_task,
-    get_task,
-    register_task,
-    registered_tasks,
 )
+from mjxbench.scenes.registry import get_task, register_task, registered_tasks

@@ -16,7 +16,6 @@ from mjxbench.scenes.template import (
     Fixture,
     InstallationTask,
     Piece,
-    register_task,
 )
 
 WOOD = (0.55, 0.42, 0.3, 1.0)
@@ -91,5 +90,4 @@ GROUND = InstallationTask(
     extra_xml='<geom name="pedestal" type="box" pos="0 0 0.15" size="0.1 0.1 0.15" rgba="0.3 0.3 0.32 1"/>',
 )
 
-register_task(DESK, overwrite=True)
-register_task(GROUND, overwrite=True)
+BUILTIN_TASKS = (DESK, GROUND)  # registered by mjxbench.scenes.registry

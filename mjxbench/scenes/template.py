@@ -3,7 +3,7 @@
 A task is an arm on a base, a material piece (a box) resting on a source fixture, a target fixture
 the piece is installed on or into, cameras, perturbation ranges and success tolerances. Desk and
 ground are two registrations of this template; users register their own from outside the package
-(`register_task(InstallationTask(...))`) and `mjxbench.envs.make(name)` builds it.
+(`mjxbench.scenes.register_task(InstallationTask(...))`, see `registry.py`) and `mjxbench.envs.make(name)` builds it.
 
 Contacts are restricted to explicit pairs (cup-piece, piece-source, piece-target): everything else
 is visual, which keeps MJX's collision work small.
@@ -177,35 +177,6 @@ class InstallationTask:
     @property
     def home(self) -> np.ndarray:
         return np.asarray(self.home_qpos if self.home_qpos is not None else self.arm.home_qpos)
-
-
-_REGISTRY: dict[str, InstallationTask] = {}
-
-
-def register_task(task: InstallationTask, *, overwrite: bool = False) -> InstallationTask:
-    if task.name in _REGISTRY and not overwrite:
-        raise ValueError(
-            f"a task named {task.name!r} is already registered; pass overwrite=True to replace it."
-        )
-    _REGISTRY[task.name] = task
-    return task
-
-
-def get_task(name: str) -> InstallationTask:
-    import mjxbench.scenes.tasks  # noqa: F401  (registers the built-in tasks)
-
-    if name not in _REGISTRY:
-        raise ValueError(
-            f"unknown scene {name!r}; registered scenes: {sorted(_REGISTRY)}. Register your own with "
-            "mjxbench.scenes.register_task(InstallationTask(...))."
-        )
-    return _REGISTRY[name]
-
-
-def registered_tasks() -> list[str]:
-    import mjxbench.scenes.tasks  # noqa: F401
-
-    return sorted(_REGISTRY)
 
 
 def _camera_xyaxes(pos, lookat) -> np.ndarray:
