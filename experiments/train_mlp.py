@@ -49,6 +49,8 @@ class Args:
     n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
     demo_seed: int = 0
     demo_action_space: Literal["ee_delta", "joint_delta"] = "ee_delta"  # how collected demos are driven
+    action_space: Literal["ee_delta", "joint_delta"] | None = None  # how the policy acts (default: as the demos)
+    deadband: float = 0.25  # joint_delta: no-op below this fraction of a lattice step of predicted motion
     seeds: int = 1
     out: pathlib.Path = pathlib.Path("runs/mlp")
     resume: bool = False
@@ -73,6 +75,8 @@ def main(args: Args) -> dict:
     print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.dq)} training / "
           f"{len(val.dq)} validation steps")
     problem = make_bc(train, val, args.bc)
+    action_space = args.action_space or demo_info["action_space"]
+    artifact_cfg = artifact_config(problem, args.bc.hidden, action_space, args.deadband)
     state = jax.jit(jax.vmap(problem.fitter.init))(seed_keys(range(args.seeds)))
     fit_chunk = jax.jit(jax.vmap(problem.fitter.chunk, in_axes=(0, None, None)))
     chunk = lambda s: fit_chunk(s, problem.train, problem.val)  # noqa: E731
@@ -83,7 +87,7 @@ def main(args: Args) -> dict:
                    if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard")},
         "demos": demo_info,
         "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
-        "artifact": recipe("mlp", artifact_config(problem, args.bc.hidden), args.scene),
+        "artifact": recipe("mlp", artifact_cfg, args.scene),
     }
 
     def postfix(stage, row):
@@ -105,13 +109,13 @@ def main(args: Args) -> dict:
                       title=f"MLP on {args.scene} ({args.seeds} seed(s))")
 
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
-    env = make(args.scene, action_space="ee_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
-    policy = bc_policy(env, problem.model)
+    env = make(args.scene, action_space=action_space, perturbation=args.perturbation, episode_steps=args.episode_steps)
+    policy = bc_policy(env, problem.model, args.deadband)
     result = ckpt.evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
-    fixed_env = make(args.scene, action_space="ee_delta", perturbation="none", episode_steps=args.episode_steps)
+    fixed_env = make(args.scene, action_space=action_space, perturbation="none", episode_steps=args.episode_steps)
     fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
-                                config=artifact_config(problem, args.bc.hidden), env=env, seed=0,
+                                config=artifact_cfg, env=env, seed=0,
                                 extra={"trainer": "train_mlp", "run": 0,
                                        "test": {"stream": stream("test", args.eval_seed), "n_rollouts": args.eval_rollouts,
                                                 **result["per_seed"][0]}})
@@ -120,6 +124,7 @@ def main(args: Args) -> dict:
     log.close()
     result.update(
         policy="MLP",
+        action_space=action_space,
         artifact=str(policy_path),
         n_demos=demo_info["count"],
         pickup_fixed=fixed["pickup"],

@@ -19,6 +19,7 @@ from mjxbench.agents.networks import DemoSteps, demo_steps
 from mjxbench.demos.collect import ee_delta_labels
 from mjxbench.demos.dataset import Episode
 from mjxbench.demos.expert import make_expert
+from mjxbench.envs import controllers as ctl
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
 from mjxbench.policies import Policy
@@ -239,3 +240,15 @@ def test_single_program_training_matches_chunks(desk):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     assert not np.allclose(np.asarray(whole.params["params"]["MLP_0"]["Dense_2"]["kernel"][0]),
                            np.asarray(whole.params["params"]["MLP_0"]["Dense_2"]["kernel"][1]))  # seeds differ
+
+
+def test_lattice_action_moves_the_dominant_joint_and_switches_suction_first():
+    step, band = 0.1, 0.25
+    act = lambda dq, on=False, cmd=False: int(mlp_bc.lattice_action(jnp.asarray(dq), jnp.asarray(on), jnp.asarray(cmd), step, band))  # noqa: E731
+    n = 3
+    assert act([0.01, -0.06, 0.03]) == ctl.joint_action_index(1, -1)
+    assert act([0.04, 0.0, 0.0]) == ctl.joint_action_index(0, +1)
+    assert act([0.02, -0.02, 0.01]) == 0  # every motion below the deadband: no-op
+    assert act([0.0, 0.09, 0.0], on=True) == ctl.suction_on_action(n)  # suction change before motion
+    assert act([0.0, 0.09, 0.0], on=True, cmd=True) == ctl.joint_action_index(1, +1)
+    assert act([0.0, 0.0, 0.0], on=False, cmd=True) == ctl.suction_off_action(n)

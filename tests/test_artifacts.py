@@ -147,6 +147,16 @@ def test_mlp_and_hrl_artifacts_round_trip(joint_env, steps, tmp_path):
     policy, loaded = load(path, ee_env)
     _same_leaves(loaded, params)
     assert set(read_spec(path).normalizers) == {".obs_norm", ".dq_norm"}
+    # The same network acting on the joint lattice (Table 1's setting): one artifact per action space.
+    joint_cfg = mlp_bc.artifact_config(problem, bc.hidden, "joint_delta", deadband=0.3)
+    path = save(tmp_path / "mlp_joint", family="mlp", params=params, config=joint_cfg, env=joint_env)
+    assert read_spec(path).action_space == "joint_delta"
+    policy, loaded = load(path, joint_env)
+    obs, key = _obs(joint_env, 1), jax.random.PRNGKey(0)
+    action, _ = jax.jit(lambda p, o: policy.apply(p, o, policy.init(p, o, key), key))(loaded, obs)
+    assert action.dtype == jnp.int32 and 0 <= int(action) < joint_env.num_actions
+    with pytest.raises(ArtifactError, match="acting in 'joint_delta'"):
+        load(path, ee_env)
 
     config = hrl.HRLConfig(subgoal_hidden=(16, 16), subgoal_fit=mlp_bc.FitConfig(steps=10, eval_every=10))
     agent = hrl.make_hrl(joint_env, config, CONFIG, train, val)

@@ -336,3 +336,27 @@ def test_format_rate_is_percent_with_interval():
 
     assert format_rate({"rate": 0.72, "ci": [0.583, 0.826]}) == "72% [58, 83]"
     assert format_rate({"rate": 0.0, "ci": [0.0, 0.0714]}) == "0% [0, 7]"
+
+
+RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results"
+
+
+def test_committed_results_readme_matches_its_json_files():
+    """results/README.md's tables are exactly what the report makes of the committed JSONs."""
+    assert report.regenerate_readme(RESULTS, check=True), (
+        f"{RESULTS / 'README.md'} is stale: run python -m mjxbench.eval.report results/")
+
+
+def test_results_directory_regeneration_and_check(files, tmp_path, capsys):
+    (tmp_path / "table1").mkdir()
+    shutil.copy(files[0], tmp_path / "table1" / "desk_mlp.json")
+    with pytest.raises(SystemExit) as stale:
+        report.main([str(tmp_path), "--check"])  # no README.md yet: stale
+    assert stale.value.code == 1
+    assert report.main([str(tmp_path)]) == 0
+    text = (tmp_path / "README.md").read_text()
+    assert report.BEGIN in text and "MLP (paper, 100 demos) | — | 100% | 0.020 | yes" in text
+    assert "(no results in" in text  # Table 2's slot, empty until its JSONs land
+    (tmp_path / "README.md").write_text(text.replace(report.END, report.END + "\nprose kept\n"))
+    assert report.main([str(tmp_path), "--check"]) == 0
+    assert "prose kept" in (tmp_path / "README.md").read_text()

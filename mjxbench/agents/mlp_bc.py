@@ -8,11 +8,16 @@ logistic output (BCE). Demonstrations are split by episode into training and val
 both losses are recorded through training, and the overfit signal is validation loss ending
 above the training loss and above its own minimum.
 
-Executing a joint-space action: the env has no continuous joint action space, so the policy
-turns dq into the equivalent Cartesian motion of the cup by forward kinematics,
-pose(q + dq) relative to pose(q), and sends it as an ee_delta action, whose damped
-least-squares IK realises that motion (for the 7-joint Panda, up to the null-space component,
-which does not move the cup). Policies therefore run on `make(scene, action_space="ee_delta")`.
+Executing the predicted joint motion, in either action space:
+- joint_delta (the paper's Table 1 setting, the DQN's actions): the discrete move of the joint
+  with the largest predicted motion in its direction, a no-op when every predicted motion is
+  below `deadband` of a lattice step (the smoothed demonstrations move about one step per
+  control step, split over the joints in use), and the suction command when the predicted
+  suction differs from the commanded one (the expert's priority).
+- ee_delta: dq becomes the equivalent Cartesian motion of the cup by forward kinematics,
+  pose(q + dq) relative to pose(q), sent as an ee_delta action whose damped least-squares IK
+  realises that motion (for the 7-joint Panda, up to the null-space component, which does not
+  move the cup).
 
 The supervised fitter (`make_fit`) is shared with the hierarchical agent's subgoal network.
 """
@@ -210,18 +215,29 @@ def joint_motion_action(env, q, dq, suction_on) -> jax.Array:
     return jnp.clip(action, -1.0, 1.0)
 
 
-def bc_policy(env, model: MLP) -> Policy:
-    """Deterministic Policy of a trained BC MLP (params: BCParams) acting through ee_delta."""
-    if env.action_space != ctl.EE_DELTA:
-        raise ValueError(
-            f"the MLP policy outputs joint motion executed as Cartesian ee_delta actions; build the env "
-            f"with make(scene, action_space='ee_delta') (got action_space={env.action_space!r})"
-        )
+def lattice_action(dq, suction_on, suction_cmd, step: float, deadband: float) -> jax.Array:
+    """The joint_delta action executing joint motion dq (n,): see the module docstring."""
+    n = dq.shape[0]
+    j = jnp.argmax(jnp.abs(dq))
+    move = jnp.where(jnp.abs(dq[j]) < deadband * step, 0, 1 + 2 * j + (dq[j] < 0))
+    suction_action = jnp.where(suction_on, ctl.suction_on_action(n), ctl.suction_off_action(n))
+    return jnp.where(suction_on != suction_cmd, suction_action, move).astype(jnp.int32)
+
+
+def bc_policy(env, model: MLP, deadband: float = 0.25) -> Policy:
+    """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space."""
+    if env.action_space not in ctl.ACTION_SPACES:
+        raise ValueError(f"the MLP policy acts in one of {ctl.ACTION_SPACES}, got action_space={env.action_space!r}")
+    if not 0 < deadband < 1:
+        raise ValueError(f"deadband={deadband} must be in (0, 1) (a fraction of the lattice step)")
     n = env.n_joints
 
     def act(params: BCParams, obs, key):
         out = model.apply(params.net, params.obs_norm(obs_features(obs)))
-        return joint_motion_action(env, obs["joints"][:n], params.dq_norm.inverse(out[:n]), out[n] > 0)
+        dq, suction_on = params.dq_norm.inverse(out[:n]), out[n] > 0
+        if env.action_space == ctl.JOINT_DELTA:
+            return lattice_action(dq, suction_on, obs["suction"][0] > 0.5, env.controller.joint_step, deadband)
+        return joint_motion_action(env, obs["joints"][:n], dq, suction_on)
 
     return stateless(act)
 
@@ -245,9 +261,10 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
 
 
 # -- the artifact family ---------------------------------------------------------------------------
-def artifact_config(problem: BCProblem, hidden) -> dict:
-    """What `_build_artifact` needs to rebuild the network of `problem`."""
-    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints)}
+def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.25) -> dict:
+    """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`."""
+    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints),
+            "action_space": action_space, "deadband": float(deadband)}
 
 
 def _build_artifact(config, env):
@@ -256,7 +273,7 @@ def _build_artifact(config, env):
     vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
     like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
                     Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
-    return bc_policy(env, model), like
+    return bc_policy(env, model, float(config.get("deadband", 0.25))), like
 
 
-register_family(Family("mlp", ctl.EE_DELTA, _build_artifact, trainer="experiments/train_mlp.py"))
+register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py"))

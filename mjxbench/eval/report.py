@@ -1,6 +1,12 @@
 """Markdown tables and plots from evaluator result files.
 
     python -m mjxbench.eval.report results/*.json --out results/report.md --plots results/
+    python -m mjxbench.eval.report results/            # regenerate the tables in results/README.md
+    python -m mjxbench.eval.report results/ --check    # exit 1 when results/README.md is stale
+
+A results directory holds table1/*.json (Stage I: experiments/benchmark.py --stage 1) and
+table2/*.json (Stage II, the VLA variants); its README.md carries the generated tables (beside the
+paper's numbers) between two marker lines, and everything outside them is prose kept as written.
 
 Table 1 (paper: MLP vs DQN): Model | Pickup success (perturbed) | Pickup success (fixed) |
 Mean joint-angle error (rad) | Overfit. Table 2 (paper: VLA models): Model | Scene | Pickup |
@@ -72,8 +78,10 @@ class Result:
 
     @property
     def label(self) -> str:
-        n_demos = self.data.get("n_demos")
-        return str(self.data["policy"]) + (f" ({n_demos} demos)" if n_demos is not None else "")
+        details = [f"{self.data['n_demos']} demos"] if self.data.get("n_demos") is not None else []
+        if self.data.get("action_space") is not None:
+            details.append(f"acting in {self.data['action_space']}")
+        return str(self.data["policy"]) + (f" ({', '.join(details)})" if details else "")
 
 
 def load_result(path: str | os.PathLike) -> Result:
@@ -248,17 +256,30 @@ def render_report(
         links = [f"![{p.stem}]({pathlib.Path(os.path.relpath(p, base)).as_posix()})" for p in plots]
         parts += ["## Plots", "\n\n".join(links)]
     sources = [f"- `{r.path}`: git {r.data.get('git_rev', 'not recorded')}" for r in results]
-    parts += ["## Sources", "\n".join(sources)]
+    parts += ["## Sources", "\n".join(sources) or "(none yet)"]
     return "\n\n".join(parts) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mjxbench.eval.report", description=__doc__.split("\n\n")[0])
-    parser.add_argument("results", nargs="+", type=pathlib.Path, help="result JSON files")
+    parser.add_argument("results", nargs="+", type=pathlib.Path, help="result JSON files, or one results directory")
+    parser.add_argument("--check", action="store_true", help="with a directory: fail when its README.md is stale")
     parser.add_argument("--out", type=pathlib.Path, help="markdown file to write (default: stdout)")
     parser.add_argument("--plots", type=pathlib.Path, help="directory for PNG plots (default: no plots)")
     parser.add_argument("--tables", type=int, nargs="+", choices=(1, 2), default=[1, 2], help="tables to include")
     args = parser.parse_args(argv)
+    if len(args.results) == 1 and args.results[0].is_dir():
+        try:
+            fresh = regenerate_readme(args.results[0], check=args.check)
+        except ResultError as e:
+            parser.exit(2, f"error: {e}\n")
+        where = args.results[0] / README
+        if args.check and not fresh:
+            parser.exit(1, f"{where} is stale: regenerate it with python -m mjxbench.eval.report {args.results[0]}\n")
+        print(f"{where}: {'up to date' if fresh else 'tables regenerated'}")
+        return 0
+    if args.check:
+        parser.error("--check needs one results directory")
     try:
         results = [load_result(p) for p in args.results]
         plots = write_plots(results, args.plots) if args.plots is not None else []
@@ -272,6 +293,49 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text, encoding="utf-8")
     return 0
+
+
+# The paper's reported numbers (single runs, no intervals), shown beside the measured tables. Its
+# Table 1 gives one pickup rate; its Stage II text says the DQN was evaluated at a fixed
+# placement, so that rate sits in the fixed column.
+PAPER_TABLE1 = ("| DQN (paper, 100 demos) | — | 100% | 0.184 | no |", "| MLP (paper, 100 demos) | — | 100% | 0.020 | yes |")
+PAPER_TABLE2 = ("| π0 (paper) | desk | 60% | 44% | 32% |", "| π0.5 (paper) | ground | 100% | 96% | 80% |",
+                "| OpenVLA (paper) | ground/desk | 0% | 0% | 0% |")
+README = "README.md"
+BEGIN = "<!-- begin generated tables: python -m mjxbench.eval.report results/ (do not edit by hand) -->"
+END = "<!-- end generated tables -->"
+
+
+def directory_tables(root: str | os.PathLike) -> str:
+    """The markdown tables of a results directory: Table 1 from table1/*.json, Table 2 from table2/*.json."""
+    root = pathlib.Path(root)
+    sections = {1: sorted(root.glob("table1/*.json")), 2: sorted(root.glob("table2/*.json"))}
+    results = {k: [load_result(p) for p in paths] for k, paths in sections.items()}
+    everything = results[1] + results[2]
+    parts = [tolerance_header(everything), _interval_note(everything)] if everything else []
+    for k, title, table, paper in ((1, "Table 1: MLP vs DQN (Stage I, desk)", table1, PAPER_TABLE1),
+                                   (2, "Table 2: VLA models (Stage II)", table2, PAPER_TABLE2)):
+        measured = table(results[k]) if results[k] else f"(no results in {root.name}/table{k}/ yet)"
+        lines = [TABLE1_HEADER if k == 1 else TABLE2_HEADER, "|---|---|---|---|---|", *paper]
+        parts += [f"## {title}", "Measured:", measured, "The paper:", "\n".join(lines)]
+    sources = [f"- `{pathlib.Path(r.path).relative_to(root).as_posix()}`: git {r.data.get('git_rev', 'not recorded')}, "
+               f"stream {json.dumps(r.data.get('stream'))}" for r in everything]
+    parts += ["## Sources", "\n".join(sources) or "(none yet)"]
+    return "\n\n".join(parts)
+
+
+def regenerate_readme(root: str | os.PathLike, check: bool = False) -> bool:
+    """Rewrite the generated block of root/README.md (check: only compare). -> whether it was up to date."""
+    path = pathlib.Path(root) / README
+    text = path.read_text(encoding="utf-8") if path.exists() else f"# Results\n\n{BEGIN}\n{END}\n"
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        raise ResultError(f"{path}: needs exactly one {BEGIN!r} line followed by one {END!r} line")
+    head, rest = text.split(BEGIN)
+    old, tail = rest.split(END)
+    new = "\n" + directory_tables(root) + "\n"
+    if old != new and not check:
+        path.write_text(head + BEGIN + new + END + tail, encoding="utf-8")
+    return old == new
 
 
 def _parse_rate(block, where: str) -> Rate:

@@ -61,7 +61,7 @@ class Family:
     """
 
     name: str
-    action_space: str
+    action_space: str | tuple[str, ...]  # one, or every action space its policies can act in
     build: Callable[[Mapping, Any], tuple[Any, Any]]
     trainer: str  # the command that trains one, for error messages
     deploy: Callable[[Any, Mapping, Any], Any] | None = None
@@ -149,7 +149,7 @@ def save(path, *, family: str, params, config: Mapping, env, command: str | None
     from mjxbench.provenance import provenance, to_json_safe
 
     fam = _family(family)
-    if env.action_space != fam.action_space:
+    if env.action_space not in ((fam.action_space,) if isinstance(fam.action_space, str) else fam.action_space):
         raise ArtifactError(f"a {family!r} policy acts in {fam.action_space!r}, but the env given to save() uses "
                             f"{env.action_space!r}; pass the env the policy was evaluated in")
     path = pathlib.Path(path)

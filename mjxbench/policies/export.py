@@ -108,7 +108,8 @@ def export_run(run_dir, out=None, step: int | None = None) -> pathlib.Path:
             "written before checkpoints could be exported; retrain with the same command"
         )
     fam = artifact._family(rec["family"], rec["module"])
-    env = make(rec["scene"], action_space=fam.action_space)
+    spaces = (fam.action_space,) if isinstance(fam.action_space, str) else fam.action_space
+    env = make(rec["scene"], action_space=rec["config"].get("action_space", spaces[0]))
     _, like = fam.build(rec["config"], env)
     tree, meta, step = ckpt.restore_raw(directory, step)
     run = select_run(rec, meta["history"])

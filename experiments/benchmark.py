@@ -1,0 +1,164 @@
+"""The paper's benchmark stages from one command: result JSONs, regenerated tables, shipped policies.
+
+    python experiments/benchmark.py --stage 1                 # Table 1: the paper's protocol (desk)
+    python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
+    python experiments/benchmark.py --stage all --quick --out /tmp/bench   # every stage at CI size
+    python experiments/benchmark.py --stage 1 --checkpoints checkpoints/  # also rebuild the shipped policies
+
+Stage 1 (Table 1 as the paper ran it): --demos scripted-expert demonstrations of the desk scene
+driven in joint_delta (the demonstration placement stream), then on the SAME demonstrations the
+MLP (regression, acting on the joint lattice), the DQN and the hierarchical agent, each evaluated
+on the same --rollouts perturbed test placements and the fixed placement. Stage 2: the three VLA
+variants per scene through experiments/finetune_flow_head.py (--demos-desk / --demos-ground
+demonstrations with images). Every trainer's own main runs with its own defaults except what is
+set here; each writes its run under <runs>/, and its result JSON (config, seeds, git revision,
+versions, placement stream) is copied to <out>/table1/ or <out>/table2/, after which
+<out>/README.md's tables are regenerated (python -m mjxbench.eval.report <out>).
+
+With --checkpoints DIR each trained policy's artifact is copied to DIR/<scene>_<family>/ beside
+an expected.json for tests/test_cli_smoke.py: the rates it must reproduce on --check-rollouts
+test placements (the 95% interval measured on --rollouts placements, widened to the interval
+of the few-placement measurement itself if that falls outside it).
+--quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import shutil
+import time
+from typing import Literal
+
+import tyro
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import collect_demos
+import evaluate
+import finetune_flow_head
+import train_dqn
+import train_mlp
+from mjxbench.agents.checkpoint import run_cli
+from mjxbench.agents.dqn import DQNConfig
+from mjxbench.agents.mlp_bc import BCConfig, FitConfig
+from mjxbench.eval import report
+from mjxbench.eval.stats import wilson_interval
+from mjxbench.policies import artifact
+from mjxbench.provenance import write_result_json
+
+STAGES = ("pickup", "place", "align")
+VARIANTS = ("pi0", "pi05", "openvla")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    stage: Literal["1", "2", "all"] = "all"
+    quick: bool = False  # CI size: every stage end to end in minutes; the numbers are no result
+    out: pathlib.Path = pathlib.Path("results")
+    runs: pathlib.Path = pathlib.Path("runs/benchmark")  # trainer run directories (checkpoints, curves)
+    data: pathlib.Path = pathlib.Path("data/benchmark")  # demonstration stores (reused by a rerun)
+    checkpoints: pathlib.Path | None = None  # also ship the trained policies here (checkpoints/)
+    rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
+    check_rollouts: int = 6  # test placements CI replays per shipped policy
+    demos: int = 100  # Stage I desk demonstrations (the paper's)
+    demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
+    demos_ground: int = 200
+    scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
+    variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
+    agents: tuple[str, ...] = ("mlp", "dqn", "hrl")  # Stage I rows
+    resume: bool = False  # continue killed trainer runs
+
+
+def quick(args: Args) -> Args:
+    return dataclasses.replace(args, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
+                               scenes=("desk",))
+
+
+def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
+    """(trainer main, its Args) per Table 1 row; --quick shortens only the training budgets."""
+    common = dict(scene="desk", demos=demos, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False)
+    mlp = train_mlp.Args(**common, demo_action_space="joint_delta", action_space="joint_delta",
+                         out=args.runs / "mlp")
+    dqn = train_dqn.Args(**common, agent="dqn", out=args.runs / "dqn")
+    if args.quick:
+        mlp = dataclasses.replace(mlp, bc=BCConfig(fit=FitConfig(steps=200, eval_every=100)))
+        dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4))
+    runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
+            "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / "hrl"))}
+    unknown = set(args.agents) - set(runs)
+    if unknown:
+        raise ValueError(f"--agents {sorted(unknown)} unknown; choose from {sorted(runs)}")
+    return {name: runs[name] for name in args.agents}
+
+
+def stage1(args: Args) -> list[pathlib.Path]:
+    demos = collect_demos.collect_to_store(collect_demos.Args(
+        scene="desk", n=args.demos, out=args.data / f"desk{args.demos}_joint_delta", action_space="joint_delta"))
+    written = []
+    for name, (main, run_args) in stage1_runs(args, demos).items():
+        result = main(run_args)
+        written.append(record(args, "table1", f"desk_{name}", result, run_args))
+        if args.checkpoints is not None:
+            ship(args, pathlib.Path(result["artifact"]), result)
+    return written
+
+
+def stage2(args: Args) -> list[pathlib.Path]:
+    written = []
+    for scene in args.scenes:
+        n = args.demos_desk if scene == "desk" else args.demos_ground
+        for variant in args.variants:
+            run_args = finetune_flow_head.Args(scene=scene, variant=variant, n_demos=n, eval_rollouts=args.rollouts,
+                                               out=args.runs / f"{scene}_{variant}", resume=args.resume,
+                                               tensorboard=False)
+            if args.quick:
+                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=20))
+            result = finetune_flow_head.main(run_args)
+            written.append(record(args, "table2", f"{scene}_{variant}", result, run_args))
+    return written
+
+
+def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib.Path:
+    """The trainer's result (its provenance included) under <out>/<table>/, with how the benchmark ran it."""
+    kept = {k: v for k, v in result.items() if k not in ("history", "subgoal_history")}  # curves stay in the run
+    kept["benchmark"] = {"command": artifact.default_command(), "quick": args.quick, "run": str(run_args.out)}
+    return write_result_json(args.out / table / f"{name}.json", kept)
+
+
+def ship(args: Args, source: pathlib.Path, result: dict) -> pathlib.Path:
+    """Copy an artifact to <checkpoints>/<scene>_<family>/ with the expected.json CI replays."""
+    spec = artifact.read_spec(source)
+    dest = args.checkpoints / f"{spec.scene}_{spec.family}"
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(source, dest)
+    check = evaluate.main(evaluate.Args(policy=str(dest), rollouts=args.check_rollouts, seed=0))
+    expected = {"rollouts": args.check_rollouts, "seed": 0, "max_steps": None, "perturbation": "paper"}
+    for stage in STAGES:
+        lo, hi = result[stage]["ci"]
+        rate = check[stage]["rate"]
+        if not lo <= rate <= hi:  # a few placements can land outside the 50-placement interval
+            lo, hi = wilson_interval(check[stage]["successes"], args.check_rollouts)
+        expected[stage] = [float(lo), float(hi)]
+        expected[f"{stage}_measured"] = {"few": rate, "rollouts": result[stage]}
+    (dest / "expected.json").write_text(json.dumps(expected, indent=2) + "\n")
+    return dest
+
+
+def main(args: Args) -> list[pathlib.Path]:
+    t0 = time.perf_counter()
+    args = quick(args) if args.quick else args
+    written = []
+    if args.stage in ("1", "all"):
+        written += stage1(args)
+    if args.stage in ("2", "all"):
+        written += stage2(args)
+    report.regenerate_readme(args.out)
+    print(f"benchmark stage {args.stage}{' (quick)' if args.quick else ''}: {len(written)} result files in "
+          f"{args.out}, tables in {args.out / report.README}, {time.perf_counter() - t0:.0f}s")
+    return written
+
+
+if __name__ == "__main__":
+    run_cli(main, tyro.cli(Args))
