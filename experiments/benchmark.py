@@ -133,8 +133,10 @@ def ship(args: Args, source: pathlib.Path, result: dict) -> pathlib.Path:
     if dest.exists():
         shutil.rmtree(dest)
     shutil.copytree(source, dest)
-    check = evaluate.main(evaluate.Args(policy=str(dest), rollouts=args.check_rollouts, seed=0))
-    expected = {"rollouts": args.check_rollouts, "seed": 0, "max_steps": None, "perturbation": "paper"}
+    # The episode length the trainer evaluated with (150 desk steps), not the env's longer default.
+    max_steps = result["config"]["episode_steps"]
+    check = evaluate.main(evaluate.Args(policy=str(dest), rollouts=args.check_rollouts, seed=0, max_steps=max_steps))
+    expected = {"rollouts": args.check_rollouts, "seed": 0, "max_steps": max_steps, "perturbation": "paper"}
     for stage in STAGES:
         lo, hi = result[stage]["ci"]
         rate = check[stage]["rate"]
@@ -143,7 +145,38 @@ def ship(args: Args, source: pathlib.Path, result: dict) -> pathlib.Path:
         expected[stage] = [float(lo), float(hi)]
         expected[f"{stage}_measured"] = {"few": rate, "rollouts": result[stage]}
     (dest / "expected.json").write_text(json.dumps(expected, indent=2) + "\n")
+    write_checkpoints_readme(args.checkpoints)
     return dest
+
+
+CHECKPOINTS_HEAD = """# Shipped reference policies
+
+Each directory is a policy artifact (`python experiments/evaluate.py --policy checkpoints/<name>`)
+with `expected.json`, the rates `tests/test_cli_smoke.py` replays on its first few test placements
+and the intervals they must fall in. Rebuild the RL ones (and this list) with
+
+    python experiments/benchmark.py --stage 1 --checkpoints checkpoints/
+
+Success on the test placements (95% Wilson interval), as measured when each was trained:
+
+| Policy | Scene | Acts in | Test placements | Pickup | Place | Align | Size |
+|---|---|---|---|---|---|---|---|
+"""
+
+
+def write_checkpoints_readme(root: pathlib.Path) -> pathlib.Path:
+    """checkpoints/README.md: one row per shipped policy, from its artifact and expected.json."""
+    rows = []
+    for d in sorted(p for p in root.iterdir() if (p / "expected.json").is_file()):
+        spec, expected = artifact.read_spec(d), json.loads((d / "expected.json").read_text())
+        measured = [expected.get(f"{s}_measured", {}).get("rollouts") for s in STAGES]
+        cells = [report.format_rate(m) if m else "see expected.json" for m in measured]
+        n = measured[0]["n"] if measured[0] and "n" in measured[0] else "—"
+        size = sum(f.stat().st_size for f in d.iterdir()) / 1e6
+        rows.append(f"| `{d.name}` | {spec.scene} | {spec.action_space} | {n} | " + " | ".join(cells) + f" | {size:.2f} MB |")
+    path = root / "README.md"
+    path.write_text(CHECKPOINTS_HEAD + "\n".join(rows) + "\n")
+    return path
 
 
 def main(args: Args) -> list[pathlib.Path]:

@@ -50,7 +50,7 @@ class Args:
     demo_seed: int = 0
     demo_action_space: Literal["ee_delta", "joint_delta"] = "ee_delta"  # how collected demos are driven
     action_space: Literal["ee_delta", "joint_delta"] | None = None  # how the policy acts (default: as the demos)
-    deadband: float = 0.25  # joint_delta: no-op below this fraction of a lattice step of predicted motion
+    deadband: float = 0.5  # joint_delta: a joint moves once its accumulated predicted motion reaches this fraction of a step
     seeds: int = 1
     out: pathlib.Path = pathlib.Path("runs/mlp")
     resume: bool = False

@@ -242,13 +242,21 @@ def test_single_program_training_matches_chunks(desk):
                            np.asarray(whole.params["params"]["MLP_0"]["Dense_2"]["kernel"][1]))  # seeds differ
 
 
-def test_lattice_action_moves_the_dominant_joint_and_switches_suction_first():
-    step, band = 0.1, 0.25
-    act = lambda dq, on=False, cmd=False: int(mlp_bc.lattice_action(jnp.asarray(dq), jnp.asarray(on), jnp.asarray(cmd), step, band))  # noqa: E731
-    n = 3
-    assert act([0.01, -0.06, 0.03]) == ctl.joint_action_index(1, -1)
-    assert act([0.04, 0.0, 0.0]) == ctl.joint_action_index(0, +1)
-    assert act([0.02, -0.02, 0.01]) == 0  # every motion below the deadband: no-op
-    assert act([0.0, 0.09, 0.0], on=True) == ctl.suction_on_action(n)  # suction change before motion
-    assert act([0.0, 0.09, 0.0], on=True, cmd=True) == ctl.joint_action_index(1, +1)
-    assert act([0.0, 0.0, 0.0], on=False, cmd=True) == ctl.suction_off_action(n)
+def test_lattice_action_pays_accumulated_motion_out_in_steps_and_switches_suction_first():
+    step, band, n = 0.1, 0.5, 3
+
+    def run(dqs, on=False, cmd=False):
+        r, actions = jnp.zeros(n), []
+        for dq in dqs:
+            a, r = mlp_bc.lattice_action(r, jnp.asarray(dq), jnp.asarray(on), jnp.asarray(cmd), step, band)
+            actions.append(int(a))
+        return actions, np.asarray(r)
+
+    # 0.03 rad/step on joint 1 and -0.02 on joint 2: over 10 steps three +steps and two -steps.
+    actions, r = run([[0.0, 0.03, -0.02]] * 10)
+    assert actions.count(ctl.joint_action_index(1, +1)) == 3 and actions.count(ctl.joint_action_index(2, -1)) == 2
+    assert actions.count(0) == 5 and np.all(np.abs(r) < band * step)
+    assert run([[0.01, 0.0, 0.0]] * 4)[0] == [0, 0, 0, 0]  # below half a step so far: no-op
+    assert run([[0.0, 0.09, 0.0]], on=True)[0] == [ctl.suction_on_action(n)]  # suction change before motion
+    assert run([[0.0, 0.09, 0.0]], on=True, cmd=True)[0] == [ctl.joint_action_index(1, +1)]
+    assert run([[0.0, 0.0, 0.0]], on=False, cmd=True)[0] == [ctl.suction_off_action(n)]

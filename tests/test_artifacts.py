@@ -148,7 +148,7 @@ def test_mlp_and_hrl_artifacts_round_trip(joint_env, steps, tmp_path):
     _same_leaves(loaded, params)
     assert set(read_spec(path).normalizers) == {".obs_norm", ".dq_norm"}
     # The same network acting on the joint lattice (Table 1's setting): one artifact per action space.
-    joint_cfg = mlp_bc.artifact_config(problem, bc.hidden, "joint_delta", deadband=0.3)
+    joint_cfg = mlp_bc.artifact_config(problem, bc.hidden, "joint_delta", deadband=0.6)
     path = save(tmp_path / "mlp_joint", family="mlp", params=params, config=joint_cfg, env=joint_env)
     assert read_spec(path).action_space == "joint_delta"
     policy, loaded = load(path, joint_env)

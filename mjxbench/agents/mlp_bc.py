@@ -9,11 +9,14 @@ both losses are recorded through training, and the overfit signal is validation 
 above the training loss and above its own minimum.
 
 Executing the predicted joint motion, in either action space:
-- joint_delta (the paper's Table 1 setting, the DQN's actions): the discrete move of the joint
-  with the largest predicted motion in its direction, a no-op when every predicted motion is
-  below `deadband` of a lattice step (the smoothed demonstrations move about one step per
-  control step, split over the joints in use), and the suction command when the predicted
-  suction differs from the commanded one (the expert's priority).
+- joint_delta (the paper's Table 1 setting, the DQN's actions): the predicted motion is
+  accumulated in the policy's carry and paid out one lattice step at a time (sigma-delta
+  modulation): the joint with the largest accumulated motion moves once that reaches
+  `deadband` of a step, else a no-op. The smoothed demonstrations move a few hundredths of a
+  radian per step spread over several joints, so moving the dominant joint a whole step every
+  step (measured: 0% pickup on 50 test placements) overshoots it and starves the others. The
+  suction command goes first when the predicted suction differs from the commanded one (the
+  expert's priority).
 - ee_delta: dq becomes the equivalent Cartesian motion of the cup by forward kinematics,
   pose(q + dq) relative to pose(q), sent as an ee_delta action whose damped least-squares IK
   realises that motion (for the 7-joint Panda, up to the null-space component, which does not
@@ -215,31 +218,47 @@ def joint_motion_action(env, q, dq, suction_on) -> jax.Array:
     return jnp.clip(action, -1.0, 1.0)
 
 
-def lattice_action(dq, suction_on, suction_cmd, step: float, deadband: float) -> jax.Array:
-    """The joint_delta action executing joint motion dq (n,): see the module docstring."""
+def lattice_action(residual, dq, suction_on, suction_cmd, step: float, deadband: float):
+    """-> (joint_delta action, new residual): pay accumulated joint motion out in lattice steps."""
     n = dq.shape[0]
-    j = jnp.argmax(jnp.abs(dq))
-    move = jnp.where(jnp.abs(dq[j]) < deadband * step, 0, 1 + 2 * j + (dq[j] < 0))
+    r = jnp.clip(residual + dq, -2 * step, 2 * step)  # bounded: a joint at its limit cannot wind up
+    j = jnp.argmax(jnp.abs(r))
+    moves = jnp.abs(r[j]) >= deadband * step
+    sign = jnp.where(r[j] < 0, -1.0, 1.0)
+    move = jnp.where(moves, 1 + 2 * j + (r[j] < 0), 0)
     suction_action = jnp.where(suction_on, ctl.suction_on_action(n), ctl.suction_off_action(n))
-    return jnp.where(suction_on != suction_cmd, suction_action, move).astype(jnp.int32)
+    switch = suction_on != suction_cmd
+    paid = r.at[j].add(-jnp.where(moves & ~switch, sign * step, 0.0))
+    return jnp.where(switch, suction_action, move).astype(jnp.int32), paid
 
 
-def bc_policy(env, model: MLP, deadband: float = 0.25) -> Policy:
+def bc_policy(env, model: MLP, deadband: float = 0.5) -> Policy:
     """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space."""
     if env.action_space not in ctl.ACTION_SPACES:
         raise ValueError(f"the MLP policy acts in one of {ctl.ACTION_SPACES}, got action_space={env.action_space!r}")
-    if not 0 < deadband < 1:
-        raise ValueError(f"deadband={deadband} must be in (0, 1) (a fraction of the lattice step)")
+    if not 0 < deadband <= 1:
+        raise ValueError(f"deadband={deadband} must be in (0, 1] (a fraction of the lattice step)")
     n = env.n_joints
 
-    def act(params: BCParams, obs, key):
+    def predict(params: BCParams, obs):
         out = model.apply(params.net, params.obs_norm(obs_features(obs)))
-        dq, suction_on = params.dq_norm.inverse(out[:n]), out[n] > 0
-        if env.action_space == ctl.JOINT_DELTA:
-            return lattice_action(dq, suction_on, obs["suction"][0] > 0.5, env.controller.joint_step, deadband)
-        return joint_motion_action(env, obs["joints"][:n], dq, suction_on)
+        return params.dq_norm.inverse(out[:n]), out[n] > 0
 
-    return stateless(act)
+    if env.action_space == ctl.EE_DELTA:
+        def act(params: BCParams, obs, key):
+            dq, suction_on = predict(params, obs)
+            return joint_motion_action(env, obs["joints"][:n], dq, suction_on)
+
+        return stateless(act)
+
+    def init(params, obs, key):
+        return jnp.zeros((n,), jnp.float32)
+
+    def apply(params: BCParams, obs, residual, key):
+        dq, suction_on = predict(params, obs)
+        return lattice_action(residual, dq, suction_on, obs["suction"][0] > 0.5, env.controller.joint_step, deadband)
+
+    return Policy(init=init, apply=apply)
 
 
 def seed_keys(seeds) -> jax.Array:
@@ -261,7 +280,7 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
 
 
 # -- the artifact family ---------------------------------------------------------------------------
-def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.25) -> dict:
+def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.5) -> dict:
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`."""
     return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints),
             "action_space": action_space, "deadband": float(deadband)}
@@ -273,7 +292,7 @@ def _build_artifact(config, env):
     vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
     like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
                     Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
-    return bc_policy(env, model, float(config.get("deadband", 0.25))), like
+    return bc_policy(env, model, float(config.get("deadband", 0.5))), like
 
 
 register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py"))
