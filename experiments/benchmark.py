@@ -42,10 +42,11 @@ import train_mlp
 from mjxbench.agents.checkpoint import run_cli
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
+from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
 from mjxbench.eval.stats import wilson_interval
 from mjxbench.policies import artifact
-from mjxbench.provenance import write_result_json
+from mjxbench.provenance import to_json_safe, write_result_json
 
 STAGES = ("pickup", "place", "align")
 VARIANTS = ("pi0", "pi05", "openvla")
@@ -68,6 +69,7 @@ class Args:
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl")  # Stage I rows
     resume: bool = False  # continue killed trainer runs
+    reuse: bool = False  # Stage I: keep a run whose <runs>/<row>/result.json has the same config
 
 
 def quick(args: Args) -> Args:
@@ -78,11 +80,14 @@ def quick(args: Args) -> Args:
 def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
     """(trainer main, its Args) per Table 1 row; --quick shortens only the training budgets."""
     common = dict(scene="desk", demos=demos, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False)
+    # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
+    # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
+    # demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
     mlp = train_mlp.Args(**common, demo_action_space="joint_delta", action_space="joint_delta",
-                         out=args.runs / "mlp")
+                         bc=BCConfig(smoothing=SmoothingConfig(window=5, passes=1)), out=args.runs / "mlp")
     dqn = train_dqn.Args(**common, agent="dqn", out=args.runs / "dqn")
     if args.quick:
-        mlp = dataclasses.replace(mlp, bc=BCConfig(fit=FitConfig(steps=200, eval_every=100)))
+        mlp = dataclasses.replace(mlp, bc=dataclasses.replace(mlp.bc, fit=FitConfig(steps=200, eval_every=100)))
         dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4))
     runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
             "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / "hrl"))}
@@ -97,11 +102,28 @@ def stage1(args: Args) -> list[pathlib.Path]:
         scene="desk", n=args.demos, out=args.data / f"desk{args.demos}_joint_delta", action_space="joint_delta"))
     written = []
     for name, (main, run_args) in stage1_runs(args, demos).items():
-        result = main(run_args)
+        result = finished(run_args) if args.reuse else None
+        if result is None:
+            result = main(run_args)
+        else:
+            print(f"{name}: reusing {run_args.out / 'result.json'} (same config)")
         written.append(record(args, "table1", f"desk_{name}", result, run_args))
         if args.checkpoints is not None:
-            ship(args, pathlib.Path(result["artifact"]), result)
+            ship(args, run_args.out / artifact.ARTIFACT_DIR, result)
     return written
+
+
+BOOKKEEPING = ("out", "resume", "tensorboard")  # settings that do not change a run's numbers
+
+
+def finished(run_args) -> dict | None:
+    """The result.json of a completed run with the same config as `run_args` (else None)."""
+    path = run_args.out / "result.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    same = lambda config: {k: v for k, v in config.items() if k not in BOOKKEEPING}  # noqa: E731
+    return result if same(result["config"]) == same(to_json_safe(dataclasses.asdict(run_args), "config")) else None
 
 
 def stage2(args: Args) -> list[pathlib.Path]:
