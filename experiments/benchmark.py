@@ -2,7 +2,7 @@
 
     python experiments/benchmark.py --stage 1                 # Table 1: the paper's protocol (desk)
     python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
-    python experiments/benchmark.py --stage all --quick --out /tmp/bench   # every stage at CI size
+    python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage 1 --checkpoints checkpoints/  # also rebuild the shipped policies
 
 Stage 1 (Table 1 as the paper ran it): --demos scripted-expert demonstrations of the desk scene
@@ -73,7 +73,13 @@ class Args:
 
 
 def quick(args: Args) -> Args:
-    return dataclasses.replace(args, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
+    """CI size; its runs, demonstrations and results go under runs/benchmark-quick/ unless given,
+    so a quick run never overwrites the committed results/."""
+    base = pathlib.Path("runs/benchmark-quick")
+    defaults = Args()
+    where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
+             if getattr(args, name) == getattr(defaults, name)}
+    return dataclasses.replace(args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
                                scenes=("desk",))
 
 
@@ -135,7 +141,7 @@ def stage2(args: Args) -> list[pathlib.Path]:
                                                out=args.runs / f"{scene}_{variant}", resume=args.resume,
                                                tensorboard=False)
             if args.quick:
-                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=20))
+                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5))
             result = finetune_flow_head.main(run_args)
             written.append(record(args, "table2", f"{scene}_{variant}", result, run_args))
     return written
