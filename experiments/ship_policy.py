@@ -31,7 +31,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    run: pathlib.Path  # a trainer's --out directory with result.json
+    run: tyro.conf.Positional[pathlib.Path]  # a trainer's --out directory with result.json
     checkpoints: pathlib.Path = ROOT / "checkpoints"
     results: pathlib.Path | None = None  # also copy result.json here (e.g. results/table2/desk_pi0.json)
     ci_rollouts: int = 4  # test placements the CI check replays (the first ones of the evaluation)
