@@ -192,6 +192,9 @@ Success on the test placements (95% Wilson interval), as measured when each was 
 """
 
 
+CHECKPOINTS_END = "<!-- end of the generated list: write_checkpoints_readme keeps what follows -->\n"
+
+
 def write_checkpoints_readme(root: pathlib.Path) -> pathlib.Path:
     """checkpoints/README.md: one row per shipped policy, from its artifact and expected.json."""
     rows = []
@@ -203,7 +206,10 @@ def write_checkpoints_readme(root: pathlib.Path) -> pathlib.Path:
         size = sum(f.stat().st_size for f in d.iterdir()) / 1e6
         rows.append(f"| `{d.name}` | {spec.scene} | {spec.action_space} | {n} | " + " | ".join(cells) + f" | {size:.2f} MB |")
     path = root / "README.md"
-    path.write_text(CHECKPOINTS_HEAD + "\n".join(rows) + "\n")
+    # What follows the generated list (e.g. the VLA policies' section) is kept as it is.
+    old = path.read_text() if path.is_file() else ""
+    kept = old.split(CHECKPOINTS_END, 1)[1] if CHECKPOINTS_END in old else ""
+    path.write_text(CHECKPOINTS_HEAD + "\n".join(rows) + "\n\n" + CHECKPOINTS_END + kept)
     return path
 
 
