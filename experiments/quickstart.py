@@ -1,6 +1,6 @@
 """Build both scenes, evaluate the scripted expert and the random/no-op baselines, print a summary.
 
-    python experiments/quickstart.py [--rollouts 8] [--out results/quickstart.json]
+    python experiments/quickstart.py [--rollouts 8] [--out runs/quickstart.json]
 """
 
 import dataclasses
@@ -22,7 +22,7 @@ class Args:
     rollouts: int = 8
     seed: int = 0
     scenes: tuple[str, ...] = ("desk", "ground")
-    out: Path = Path("results/quickstart.json")
+    out: Path = Path("runs/quickstart.json")
 
 
 def main(args: Args) -> None:
