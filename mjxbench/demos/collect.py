@@ -56,7 +56,8 @@ def _image_observer(env, cfg: CollectConfig):
     agent = make_renderer(env.mj_model, "agentview", cfg.image_size, cfg.image_size)
     wrist_size = cfg.wrist_size or cfg.image_size
     wrist = make_renderer(env.mj_model, "wrist", wrist_size, wrist_size)
-    return lambda state: {"agent": agent(state.data)[0], "wrist": wrist(state.data)[0]}
+    # Sizes and colours from env.mjx_model: a task family's bound env carries its own task's.
+    return lambda state: {"agent": agent(state.data, env.mjx_model)[0], "wrist": wrist(state.data, env.mjx_model)[0]}
 
 
 def joint_delta_labels(env, joints: np.ndarray, suction_cmd: np.ndarray) -> np.ndarray:
@@ -101,47 +102,10 @@ class Collector:
         """Rollouts start .. start+batch_size-1 as (index, episode or None when it failed `require`)."""
         idx = np.arange(start, start + self.config.batch_size)
         outcome, traj = jax.device_get(self._run(self.params, rollout_keys(self.config.seed, idx, self.config.purpose)))
-        return [(int(i), self._episode(b, int(i), outcome, traj)) for b, i in enumerate(idx)]
-
-    def _episode(self, b: int, index: int, outcome, traj) -> Episode | None:
-        env, req = self.env, self.config.require
-        if req is not None and not outcome[req][b]:
-            return None
-        length = int(outcome["episode_length"][b])
-        take = lambda x: np.asarray(x[b])  # noqa: E731
-        obs = {k: take(v) for k, v in traj["obs"].items()}
-        t = slice(0, length)
-        # Observations 0..length (the state after each step); past the scan's end the last repeats.
-        after = lambda x: np.concatenate([x[t], x[min(length, self.max_steps - 1)][None]])  # noqa: E731
-        joints_next, ee_next, suction_next = after(obs["joints"]), after(obs["ee"]), after(obs["suction"][:, 0])
-        action = take(traj["label"])[t]
-        if env.action_space == ctl.EE_DELTA:
-            ee_actions, joint_actions = action, joint_delta_labels(env, joints_next, suction_next)
-        else:
-            joint_actions, ee_actions = action, ee_delta_labels(env, ee_next, suction_next)
-        arrays = {
-            "obs/force": obs["force"][t],
-            "obs/joints": obs["joints"][t],
-            "obs/object": obs["object"][t],
-            "obs/ee": obs["ee"][t],
-            "obs/suction": obs["suction"][t],
-            "obs/target": obs["target"][t],
-            "action/joint_delta": joint_actions,
-            "action/ee_delta": ee_actions,
-            **{f"stage/{s}": take(traj["metrics"][s])[t] > 0 for s in ("pickup", "place", "align")},
-        }
-        if "observed" in traj:
-            arrays["images/agent"] = take(traj["observed"]["agent"])[t]
-            arrays["images/wrist"] = take(traj["observed"]["wrist"])[t]
-        return Episode(
-            arrays=arrays,
-            instruction=env.task.instruction,
-            scene=env.task.name,
-            seed=index,
-            success={s: bool(outcome[s][b]) for s in ("pickup", "place", "align")},
-            n_joints=env.n_joints,
-            scene_config=scene_config(env, self.config),
-        )
+        return [
+            (int(i), episode_from_batch(self.env, self.config, self.max_steps, b, int(i), outcome, traj))
+            for b, i in enumerate(idx)
+        ]
 
     def episodes(self, n: int, start: int = 0, max_attempts: int | None = None) -> Iterator[Episode]:
         """Yield `n` episodes meeting `require`, trying rollout indices from `start` on."""
@@ -159,6 +123,51 @@ class Collector:
                     made += 1
                     yield ep
             index += self.config.batch_size
+
+
+def episode_from_batch(env, cfg: CollectConfig, max_steps: int, b: int, index: int, outcome, traj) -> Episode | None:
+    """Rollout `b` of a recorded batch (`outcome`, `traj` on the host) of `env` as an Episode.
+
+    None when it failed `cfg.require`. `index` is its rollout index, stored as the episode's seed.
+    """
+    req = cfg.require
+    if req is not None and not outcome[req][b]:
+        return None
+    length = int(outcome["episode_length"][b])
+    take = lambda x: np.asarray(x[b])  # noqa: E731
+    obs = {k: take(v) for k, v in traj["obs"].items()}
+    t = slice(0, length)
+    # Observations 0..length (the state after each step); past the scan's end the last repeats.
+    after = lambda x: np.concatenate([x[t], x[min(length, max_steps - 1)][None]])  # noqa: E731
+    joints_next, ee_next, suction_next = after(obs["joints"]), after(obs["ee"]), after(obs["suction"][:, 0])
+    action = take(traj["label"])[t]
+    if env.action_space == ctl.EE_DELTA:
+        ee_actions, joint_actions = action, joint_delta_labels(env, joints_next, suction_next)
+    else:
+        joint_actions, ee_actions = action, ee_delta_labels(env, ee_next, suction_next)
+    arrays = {
+        "obs/force": obs["force"][t],
+        "obs/joints": obs["joints"][t],
+        "obs/object": obs["object"][t],
+        "obs/ee": obs["ee"][t],
+        "obs/suction": obs["suction"][t],
+        "obs/target": obs["target"][t],
+        "action/joint_delta": joint_actions,
+        "action/ee_delta": ee_actions,
+        **{f"stage/{s}": take(traj["metrics"][s])[t] > 0 for s in ("pickup", "place", "align")},
+    }
+    if "observed" in traj:
+        arrays["images/agent"] = take(traj["observed"]["agent"])[t]
+        arrays["images/wrist"] = take(traj["observed"]["wrist"])[t]
+    return Episode(
+        arrays=arrays,
+        instruction=env.task.instruction,
+        scene=env.task.name,
+        seed=index,
+        success={s: bool(outcome[s][b]) for s in ("pickup", "place", "align")},
+        n_joints=env.n_joints,
+        scene_config=scene_config(env, cfg),
+    )
 
 
 def scene_config(env, cfg: CollectConfig) -> dict:

@@ -491,6 +491,11 @@ class EpisodeWriter:
         return [e["index"] for e in self._entries]
 
     @property
+    def seeds(self) -> tuple[int, ...]:
+        """Rollout seeds of the committed episodes (a resumed collection skips these)."""
+        return tuple(e["seed"] for e in self._entries)
+
+    @property
     def next_index(self) -> int:
         return self._entries[-1]["index"] + 1 if self._entries else 0
 

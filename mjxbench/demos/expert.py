@@ -77,7 +77,7 @@ def _frame_apply(pos, quat, local_pos, local_quat):
 
 def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
     task = env.task
-    half = jnp.asarray(task.piece.size)
+    half = env.piece_half
     # The target fixture's z axis expressed in the target piece frame: the approach direction.
     piece_in_fixture = _euler_to_quat(task.target.piece_euler)
     rot = np.zeros(9)

@@ -92,6 +92,8 @@ class PanelEnv(brax_base.Env):
         self._piece_qpos = int(m.jnt_qposadr[m.joint("piece_free").id])
         self._piece_dof = int(m.jnt_dofadr[m.joint("piece_free").id])
         self._piece_geom = m.geom("piece_geom").id
+        # An array attribute, not task.piece.size, so a task family can pass it as data.
+        self.piece_half = jnp.asarray(task.piece.size, jnp.float32)
         self._weld = m.equality("suction").id
         self._force_adr = int(m.sensor_adr[m.sensor("wrist_force").id])
         self._torque_adr = int(m.sensor_adr[m.sensor("wrist_torque").id])
@@ -312,7 +314,7 @@ class PanelEnv(brax_base.Env):
         """The cup's tip lies on the piece's +z face (within touch_distance of it)."""
         rot = d.xmat[self._piece_body]
         local = rot.T @ (d.site_xpos[self._cup_site] - d.xpos[self._piece_body])
-        half = jnp.asarray(self.task.piece.size)
+        half = self.piece_half
         gap = local[2] - half[2]
         inside = (jnp.abs(local[0]) <= half[0]) & (jnp.abs(local[1]) <= half[1])
         return inside & (gap > -half[2]) & (gap < self.task.tolerances.touch_distance)

@@ -195,11 +195,15 @@ def _camera_id(mj_model: mujoco.MjModel, camera: str | int) -> int:
     raise TypeError(f"camera={camera!r} must be a camera name (str) or index (int).")
 
 
+def _material_coloured(mj_model: mujoco.MjModel) -> np.ndarray:
+    """(ngeom,) bool: the geom takes its colour from its material."""
+    return (np.array(mj_model.geom_matid) >= 0) & np.all(np.array(mj_model.geom_rgba) == _DEFAULT_GEOM_RGBA, axis=1)
+
+
 def _geom_rgba(mj_model: mujoco.MjModel) -> np.ndarray:
     rgba = np.array(mj_model.geom_rgba, dtype=np.float64)
-    matid = np.array(mj_model.geom_matid)
-    use_mat = (matid >= 0) & np.all(rgba == _DEFAULT_GEOM_RGBA, axis=1)
-    rgba[use_mat] = mj_model.mat_rgba[matid[use_mat]]
+    use_mat = _material_coloured(mj_model)
+    rgba[use_mat] = mj_model.mat_rgba[np.array(mj_model.geom_matid)[use_mat]]
     return rgba
 
 
@@ -230,6 +234,9 @@ def make_renderer(
 
     `data` is an `mjx.Data` (or anything with `geom_xpos`, `geom_xmat`, `cam_xpos`, `cam_xmat`,
     e.g. a `mujoco.MjData` after `mj_forward`); render is pure, so jit and vmap it freely.
+    `render(data, model)` takes geom sizes and colours from `model` (an `mjx.Model` of the same
+    structure, possibly traced) instead of `mj_model`'s, so one renderer draws every task of a
+    family whose sizes and colours are passed as data (`mjxbench.demos.corpus`).
     Drawn: geoms whose group is in `groups`, whose rgba alpha is non-zero, and, if given, for
     which `geom_filter(geom_id)` is true (called once per geom, here; e.g. to hide the arm from a
     wrist camera). With
@@ -278,8 +285,10 @@ def make_renderer(
     for geom_type in np.unique(type_of):
         members = np.flatnonzero(type_of == geom_type)
         slices.append((_RAY_FNS[int(geom_type)], slice(int(members[0]), int(members[-1]) + 1)))
-    sizes = jnp.asarray(mj_model.geom_size[ids].T, dtype=jnp.float32)  # (3, G)
-    colours = jnp.asarray(rgba[ids, :3], dtype=jnp.float32)
+    static_sizes = jnp.asarray(mj_model.geom_size[ids].T, dtype=jnp.float32)  # (3, G)
+    static_colours = jnp.asarray(rgba[ids, :3], dtype=jnp.float32)
+    # Geoms coloured by their material keep it whatever model is given (materials are not data).
+    from_material = jnp.asarray(_material_coloured(mj_model)[ids])[:, None]
     types = jnp.asarray(type_of)
     seg_ids = jnp.asarray(ids, dtype=jnp.int32)
     directions = jnp.asarray(
@@ -291,14 +300,19 @@ def make_renderer(
     to_sun = jnp.asarray(-sun_dir / np.linalg.norm(sun_dir), dtype=jnp.float32)
     background = jnp.asarray(lighting.background, dtype=jnp.float32)
 
-    def nearest(origin_local: jax.Array, dir_local: jax.Array) -> jax.Array:
+    def nearest(sizes: jax.Array, origin_local: jax.Array, dir_local: jax.Array) -> jax.Array:
         """Hit distances (P, G) for rays given in every geom's frame, (3, P or 1, G)."""
         return jnp.concatenate(
             [fn(sizes[:, s], origin_local[..., s], dir_local[..., s]) for fn, s in slices],
             axis=-1,
         )
 
-    def render(data):
+    def render(data, model=None):
+        if model is None:
+            sizes, colours = static_sizes, static_colours
+        else:
+            sizes = jnp.asarray(model.geom_size, jnp.float32)[ids].T
+            colours = jnp.where(from_material, static_colours, jnp.asarray(model.geom_rgba, jnp.float32)[ids, :3])
         geom_pos = jnp.asarray(data.geom_xpos)[ids]
         geom_mat = jnp.reshape(jnp.asarray(data.geom_xmat), (-1, 3, 3))[ids]
         cam_pos = jnp.asarray(data.cam_xpos)[cam_id]
@@ -308,7 +322,7 @@ def make_renderer(
         # Geom g's frame: x_local = R_g^T (x - pos_g).
         to_local = lambda x: jnp.einsum("ip,gij->jpg", x, geom_mat)  # noqa: E731
         cam_local = jnp.einsum("gi,gij->jg", cam_pos - geom_pos, geom_mat)[:, None, :]
-        t_all = nearest(cam_local, to_local(rays))
+        t_all = nearest(sizes, cam_local, to_local(rays))
         k = jnp.argmin(t_all, axis=-1)
         t = jnp.take_along_axis(t_all, k[:, None], axis=-1)[:, 0]
         hit = t < far
@@ -329,7 +343,7 @@ def make_renderer(
             pos_local = jnp.einsum("gi,gij->jg", geom_pos, geom_mat)[:, None, :]
             start = to_local(point + shadow_offset * normal) - pos_local
             to_sun_local = jnp.einsum("i,gij->jg", to_sun, geom_mat)[:, None, :]
-            blocked = jnp.any(jnp.isfinite(nearest(start, to_sun_local)), axis=-1)
+            blocked = jnp.any(jnp.isfinite(nearest(sizes, start, to_sun_local)), axis=-1)
             sun = jnp.where(blocked, 0.0, sun)
         light = lighting.ambient + lighting.headlight * jnp.abs(facing) + sun
         colour = jnp.clip(colours[k] * light[:, None], 0.0, 1.0)
