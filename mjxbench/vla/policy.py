@@ -30,6 +30,8 @@ import jax.numpy as jnp
 from mjxbench.agents import checkpoint as ckpt
 from mjxbench.policies import Policy
 from mjxbench.policies.artifact import Family, register_family
+from mjxbench.policies.artifact import META_FILE as ARTIFACT_META
+from mjxbench.policies.artifact import read_params, read_spec
 from mjxbench.policies.artifact import save as save_artifact
 from mjxbench.vla.backbone import get_backbone
 from mjxbench.vla.data import CAMERA_KEYS, obs_state
@@ -217,10 +219,12 @@ def read_policy_meta(checkpoint) -> tuple[dict, int, pathlib.Path]:
 
 
 def restore_policy(checkpoint, expect_variant: str | None = None):
-    """-> (variant, head params, meta) of a policy checkpoint.
+    """-> (variant, head params, meta) of a policy checkpoint or a VLA policy artifact.
 
     ``expect_variant`` refuses a checkpoint of another variant (e.g. a pi0 head given to a pi05 run).
     """
+    if (pathlib.Path(checkpoint) / ARTIFACT_META).is_file():  # the artifact directory itself
+        return _restore_artifact(checkpoint, expect_variant)
     meta, step, path = read_policy_meta(checkpoint)
     name = meta["variant"]["name"]
     if expect_variant is not None and name != expect_variant:
@@ -230,6 +234,22 @@ def restore_policy(checkpoint, expect_variant: str | None = None):
         )
     variant = variant_from_spec(meta["variant"])
     head, meta, _ = ckpt.restore(path, like=_policy_like(variant), step=step)
+    return variant, head, meta
+
+
+def _restore_artifact(path, expect_variant: str | None):
+    """restore_policy for a policy artifact (e.g. the shipped pretrained heads in checkpoints/)."""
+    spec = read_spec(path)
+    if spec.family not in ("pi0", "pi05", "openvla"):
+        raise ckpt.CheckpointError(f"{spec.path} is a {spec.family!r} artifact, not a VLA head (pi0, pi05, openvla)")
+    variant = variant_from_spec(spec.config["variant"])
+    if expect_variant is not None and variant.name != expect_variant:
+        raise ckpt.CheckpointError(
+            f"{spec.path} holds a {variant.name!r} head but this run is --variant {expect_variant}; "
+            f"pass --variant {variant.name}"
+        )
+    head = read_params(spec, jax.eval_shape(lambda: _policy_like(variant)))
+    meta = {**spec.extra, **{k: v for k, v in spec.config.items() if k != "variant"}, "scene": spec.scene}
     return variant, head, meta
 
 

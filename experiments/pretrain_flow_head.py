@@ -1,0 +1,232 @@
+"""Pretrain a VLA head on the generated task corpus, then fine-tune it on a paper scene with few demos.
+
+    python experiments/pretrain_flow_head.py --out runs/pretrain \
+        --artifact checkpoints/pretrained_pi05 --result results/pretrain/desk_pi05.json
+
+Stages (``--stages``, each resumable; rerun the same command after a crash):
+
+- ``corpus``: generate the task families (`mjxbench.scenes.corpus`, desk and ground held out) and
+  collect scripted-expert episodes with 64 px images for every task, one compiled program per
+  family (`mjxbench.demos.corpus`), keeping only episodes that reach ``align``. Writes
+  ``<out>/corpus/<task>/`` stores and ``<out>/corpus/tally.json`` (expert success per family).
+- ``pretrain``: train the head on every corpus frame; writes the policy checkpoint
+  ``<out>/pretrain/policy`` and its artifact (``--artifact``, default ``<out>/pretrain/artifact``).
+- ``compare``: collect ``max(n_demos)`` demonstrations of ``--scene``; for each count train
+  from scratch, fine-tune the whole pretrained head, and train LoRA adapters on it (trunk only),
+  all with the same optimiser steps; evaluate these heads and the pretrained head itself
+  (zero-shot) on the same test placements in one program; write the comparison JSON.
+
+``--init PATH`` (an artifact or policy checkpoint of a pretrained head) skips pretraining.
+Fine-tuned heads keep the pretrained head's normalisers (the corpus spans the paper scenes'
+ranges); heads from scratch fit theirs on their own demonstrations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+from typing import Literal
+
+import tyro
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.demos.collect import CollectConfig
+from mjxbench.demos.corpus import collect_corpus
+from mjxbench.demos.dataset import Dataset
+from mjxbench.demos.expert import ExpertConfig
+from mjxbench.envs import make
+from mjxbench.provenance import provenance, write_result_json
+from mjxbench.scenes.corpus import CorpusConfig, generate_tasks
+from mjxbench.scenes.registry import get_task
+from mjxbench.vla import data as vdata
+from mjxbench.vla.policy import POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy
+from mjxbench.vla.policy import vla_params
+from mjxbench.vla.pretrain import corpus_frames, evaluate_heads
+from mjxbench.vla.train import TrainConfig, fit
+from mjxbench.vla.variants import make_policy_params, make_variant
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from collect_demos import Args as CollectArgs  # noqa: E402
+from collect_demos import collect_to_store  # noqa: E402
+
+METHODS = ("scratch", "full", "lora")
+STAGE_NAMES = ("corpus", "pretrain", "compare")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: pathlib.Path = pathlib.Path("runs/pretrain")
+    stages: tuple[Literal["corpus", "pretrain", "compare"], ...] = STAGE_NAMES
+    corpus: CorpusConfig = CorpusConfig()
+    episodes_per_task: int = 3  # successful expert episodes kept per generated task
+    max_rounds: int = 6  # collection rounds per family at most (each runs every task per_task times)
+    per_task: int = 2
+    image_size: int = 64
+    collect_max_steps: int = 200
+    expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
+    variant: Literal["pi0", "pi05", "openvla"] = "pi05"
+    horizon: int = 10  # chunk length of pi0 / pi05 (openvla predicts 1)
+    pretrain: TrainConfig = TrainConfig(steps=1500)
+    init: pathlib.Path | None = None  # a pretrained head (artifact or policy checkpoint): skip pretraining
+    artifact: pathlib.Path | None = None  # where the pretrained head's artifact goes; None: <out>/pretrain/artifact
+    scene: str = "desk"  # the paper scene of the fine-tuning comparison
+    n_demos: tuple[int, ...] = (5, 10, 20)
+    methods: tuple[Literal["scratch", "full", "lora"], ...] = METHODS
+    finetune: TrainConfig = TrainConfig(steps=500)
+    lora_rank: int = 16
+    replan_every: int = 5
+    eval_rollouts: int = 10
+    eval_seed: int = 0
+    eval_max_steps: int | None = None  # None: twice the longest demonstration used
+    result: pathlib.Path | None = None  # the comparison JSON; None: <out>/comparison.json
+    evaluate: bool = True  # False: only train the compare heads (e.g. from scratch while the corpus is collected)
+    data: vdata.DataConfig = vdata.DataConfig()
+
+
+def _fit(variant, frames: vdata.Frames, norms, cfg: TrainConfig, directory: pathlib.Path, meta: dict,
+         data: vdata.DataConfig, base=None):
+    train_frames, val_frames = frames.split(data.val_fraction, data.split_seed)
+    state_norm, action_norm = norms if norms is not None else vdata.fit_normalizers(train_frames, data)
+    train = vdata.training_batch(train_frames, variant, state_norm, action_norm)
+    val = None if val_frames is None else vdata.training_batch(val_frames, variant, state_norm, action_norm)
+    trained = fit(variant, train, val, cfg, directory=directory / "checkpoints", meta=meta,
+                  resume=ckpt.latest_step(directory / "checkpoints") is not None, base=base)
+    return make_policy_params(variant, trained.head, state_norm, action_norm), trained
+
+
+def _summary(trained) -> dict:
+    last = trained.history[-1]
+    return {"final_train_loss": last["train_loss"], "final_val_loss": last.get("val_loss"),
+            "train_seconds": trained.seconds, "train_steps_per_second": trained.steps_per_second}
+
+
+def stage_corpus(args: Args) -> list[dict]:
+    tasks = generate_tasks(args.corpus)
+    collect = CollectConfig(max_steps=args.collect_max_steps, image_size=args.image_size)
+    t0 = time.perf_counter()
+    tally = collect_corpus(args.out / "corpus", tasks, args.episodes_per_task, args.max_rounds, args.expert,
+                           collect, args.per_task)
+    seconds = time.perf_counter() - t0
+    payload = {"families": tally, "instructions": {t.name: t.instruction for t in tasks}, "seconds": seconds,
+               **provenance(args)}
+    write_result_json(args.out / "corpus" / "tally.json", payload)
+    for fam in tally:
+        print(f"[corpus] {fam['family']}: expert align {fam['align']['successes']}/{fam['attempts']} "
+              f"(pickup {fam['pickup']['successes']}), kept {sum(fam['episodes'].values())} episodes, "
+              f"{fam['frames']} frames")
+    return tally
+
+
+def build_variant(args: Args):
+    overrides = {} if args.variant == "openvla" else {"horizon": args.horizon}
+    return make_variant(args.variant, state_dim=vdata.STATE_DIM, **overrides)
+
+
+def replan_every(args: Args) -> int:
+    return 1 if args.variant == "openvla" else args.replan_every
+
+
+def stage_pretrain(args: Args) -> pathlib.Path:
+    variant = build_variant(args)
+    frames, stores = corpus_frames(args.out / "corpus", args.data)
+    print(f"[pretrain] {variant.name}: {frames.n_episodes} episodes, {len(frames)} frames from {len(stores)} tasks")
+    meta = {"trainer": "pretrain_flow_head", "variant": variant.name, "stores": [p.name for p in stores],
+            **{f"head.{k}": v for k, v in dataclasses.asdict(variant.config).items()},
+            **{f"train.{k}": v for k, v in dataclasses.asdict(args.pretrain).items()}}
+    head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data)
+    policy_meta = {"scene": args.scene, "image_size": args.image_size, "wrist_size": args.image_size,
+                   "backbone": args.data.backbone, "replan_every": replan_every(args),
+                   "instruction": get_task(args.scene).instruction, "pretrained_on": "generated task corpus",
+                   "held_out": ["desk", "ground"], "corpus_tasks": len(stores), "corpus_episodes": frames.n_episodes,
+                   "corpus_frames": len(frames), "train_steps": args.pretrain.steps, **_summary(trained),
+                   "init": None}
+    policy = args.out / "pretrain" / POLICY_DIR
+    save_policy(policy, args.pretrain.steps, variant, head, policy_meta)
+    artifact = export_artifact(policy, args.artifact or args.out / "pretrain" / "artifact",
+                               command="python experiments/pretrain_flow_head.py " + " ".join(sys.argv[1:]))
+    print(f"[pretrain] loss {trained.history[-1]['train_loss']:.4f}; policy {policy}; artifact {artifact}")
+    return artifact
+
+
+def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
+    variant = build_variant(args)
+    base_head, base_meta = None, {}
+    if args.evaluate or set(args.methods) - {"scratch"}:
+        restored, base_head, base_meta = restore_policy(pretrained, expect_variant=args.variant)
+        if restored.config != variant.config:
+            raise ValueError(f"{pretrained} holds a head of config {restored.config}, this run builds "
+                             f"{variant.config}; pass the --horizon it was pretrained with")
+    n_max = max(args.n_demos)
+    store = CollectArgs(scene=args.scene, n=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
+                        collect=CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps,
+                                              image_size=args.image_size))
+    ds = Dataset(collect_to_store(store))
+    norms = None if base_head is None else (base_head["state_norm"], base_head["action_norm"])
+    conditions = [{"method": "pretrained (zero-shot)", "n_demos": 0}]
+    heads = [base_head]
+    longest = 0
+    for n in args.n_demos:
+        frames = vdata.load_frames(ds, n, args.data)
+        longest = max(longest, max(frames.lengths))
+        for method in args.methods:
+            cfg = dataclasses.replace(args.finetune, lora_rank=args.lora_rank if method == "lora" else 0)
+            meta = {"trainer": "pretrain_flow_head/compare", "method": method, "n_demos": n,
+                    "from": None if method == "scratch" else str(pretrained),
+                    **{f"train.{k}": v for k, v in dataclasses.asdict(cfg).items()}}
+            head, trained = _fit(variant, frames, None if method == "scratch" else norms, cfg,
+                                 args.out / "compare" / f"{method}_{n}", meta, args.data,
+                                 base=None if method == "scratch" else base_head["model"])
+            print(f"[compare] {method} n={n}: loss {trained.history[-1]['train_loss']:.4f}")
+            heads.append(head)
+            conditions.append({"method": method, "n_demos": n, **_summary(trained)})
+    if not args.evaluate:
+        return None
+    sizes = {"agent": args.image_size, "wrist": args.image_size}
+    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size)
+    replan = replan_every(args)
+    policy = make_vla_policy(variant, replan, args.data.backbone, sizes)
+    shared = {k: v for k, v in vla_params(base_head, env.task.instruction, args.data.backbone).items() if k != "head"}
+    max_steps = args.eval_max_steps or min(2 * longest, env.episode_steps)
+    results, eval_seconds = evaluate_heads(env, policy, heads, shared, args.eval_rollouts, seed=args.eval_seed,
+                                           max_steps=max_steps)
+    rows = [{**c, **r} for c, r in zip(conditions, results, strict=True)]
+    tally_path = args.out / "corpus" / "tally.json"
+    payload = {
+        "scene": args.scene, "variant": variant.name, "pretrained": str(pretrained),
+        "pretrained_meta": {k: v for k, v in base_meta.items() if k != "history"},
+        "corpus": json.loads(tally_path.read_text())["families"] if tally_path.exists() else None,
+        "eval": {"n_rollouts": args.eval_rollouts, "seed": args.eval_seed, "stream": "test", "max_steps": max_steps,
+                 "replan_every": replan, "seconds": eval_seconds},
+        "demos": {"source": str(ds.path), "store_indices": list(ds.indices[:n_max])},
+        "rows": rows, **provenance(args),
+    }
+    path = write_result_json(args.result or args.out / "comparison.json", payload)
+    pct = lambda b: f"{100 * b['rate']:.0f}% [{100 * b['ci'][0]:.0f}, {100 * b['ci'][1]:.0f}]"  # noqa: E731
+    for row in rows:
+        print(f"  {row['method']:>22} n={row['n_demos']:>2}: pickup {pct(row['pickup'])}  place {pct(row['place'])}"
+              f"  align {pct(row['align'])}")
+    print(f"wrote {path} (evaluation {eval_seconds:.0f}s)")
+    return payload
+
+
+def main(args: Args):
+    t0 = time.perf_counter()
+    if "corpus" in args.stages:
+        stage_corpus(args)
+    pretrained = args.init
+    if "pretrain" in args.stages and pretrained is None:
+        pretrained = stage_pretrain(args)
+    if "compare" in args.stages:
+        if pretrained is None:
+            pretrained = args.artifact or args.out / "pretrain" / "artifact"
+        stage_compare(args, pretrained)
+    print(f"total {time.perf_counter() - t0:.0f}s")
+
+
+if __name__ == "__main__":
+    ckpt.run_cli(main, tyro.cli(Args))

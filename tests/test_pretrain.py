@@ -1,0 +1,57 @@
+"""Pretraining plumbing: corpus frames put back to back; a shipped head artifact restores for fine-tuning."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from mjxbench.agents.checkpoint import CheckpointError
+from mjxbench.vla import data as vdata
+from mjxbench.vla.flow_head import Normalizer
+from mjxbench.vla.policy import export_artifact, restore_policy, save_policy
+from mjxbench.vla.pretrain import concat_frames
+from mjxbench.vla.variants import make_policy_params, make_variant
+
+TINY = dict(state_dim=vdata.STATE_DIM, width=32, depth=1, num_heads=2, mlp_dim=64, horizon=8, num_steps=4)
+
+
+def _frames(lengths, offset):
+    n = sum(lengths)
+    rows = np.arange(n, dtype=np.float32)[:, None] + offset
+    return vdata.Frames(
+        agent_image=np.repeat(rows, 4, 1), wrist_image=np.repeat(rows, 4, 1), instruction=np.repeat(rows, 3, 1),
+        state=np.repeat(rows, vdata.STATE_DIM, 1), action=np.repeat(rows, 7, 1), prev_action=np.repeat(rows, 7, 1),
+        phase=np.arange(n, dtype=np.int32) % 5, lengths=tuple(lengths),
+    )
+
+
+def test_concat_frames_keeps_episodes_in_order():
+    a, b = _frames((3, 2), 0.0), _frames((4,), 100.0)
+    both = concat_frames([a, b])
+    assert both.lengths == (3, 2, 4) and len(both) == 9 and both.n_episodes == 3
+    for f in dataclasses.fields(vdata.Frames):
+        if f.name != "lengths":
+            np.testing.assert_array_equal(getattr(both, f.name), np.concatenate([getattr(a, f.name), getattr(b, f.name)]))
+    np.testing.assert_array_equal(both.select([2]).state, b.state)
+    with pytest.raises(ValueError, match="at least one"):
+        concat_frames([])
+
+
+def test_a_head_artifact_restores_as_a_fine_tuning_base(tmp_path):
+    variant = make_variant("pi05", **TINY)
+    norms = (Normalizer.from_quantiles(-np.ones(vdata.STATE_DIM), 2 * np.ones(vdata.STATE_DIM)),
+             Normalizer.from_quantiles(-np.ones(7), np.ones(7)))
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(1)), *norms)
+    meta = {"scene": "desk", "image_size": 32, "wrist_size": 32, "backbone": "efficientnet_lite0",
+            "replan_every": 4, "pretrained_on": "generated task corpus"}
+    save_policy(tmp_path / "policy", 10, variant, head, meta)
+    path = export_artifact(tmp_path / "policy", tmp_path / "pretrained_pi05")
+    restored, got, got_meta = restore_policy(path, expect_variant="pi05")
+    assert restored.config == variant.config
+    assert got_meta["replan_every"] == 4 and got_meta["scene"] == "desk"
+    assert got_meta["pretrained_on"] == "generated task corpus"
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(head), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(CheckpointError, match="holds a 'pi05' head but this run is --variant pi0"):
+        restore_policy(path, expect_variant="pi0")
