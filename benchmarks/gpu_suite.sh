@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# The GPU rows of benchmarks/RESULTS.md in one lent-GPU call (issue 10, item 6; issue 12, item 7).
+#
+#   bash benchmarks/gpu_suite.sh [suite | paper|paper1|paper2 [benchmark.py flags]]
+#
+# On the lent machine (no MuJoCo there; wheels from ../shared/tools/gpu-wheels carried as .whl/):
+#   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
+#     && export PYTHONPATH=$PWD/.site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache MPLBACKEND=Agg; bash benchmarks/gpu_suite.sh
+#
+# suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
+# 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
+# (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
+# under `timeout`, so a call stopped at its limit still returns what finished; the whole call stays
+# under SUITE_SECONDS (default 560, below the device's 600 s per command). $OUT comes back with at
+# most 8 files, so the step logs go to one suite.log.
+set -u
+part=${1:-suite}
+OUT=${OUT:-$PWD/gpu-out}
+RUNS=${RUNS:-/tmp/runs}
+mkdir -p "$OUT" "$RUNS"
+END=$((SECONDS + ${SUITE_SECONDS:-560}))
+LOG=$OUT/suite.log
+export TQDM_MININTERVAL=${TQDM_MININTERVAL:-10}  # progress bars in a log file: a line every 10 s, not every step
+
+log() { echo "[$(date -u +%T) +${SECONDS}s] $*" | tee -a "$LOG"; }
+
+# step NAME LIMIT CMD...: run CMD for at most LIMIT seconds, and never past the call's END.
+step() {
+  local name=$1 limit=$2 left=$((END - SECONDS - 5))
+  shift 2
+  ((left < limit)) && limit=$left
+  if ((limit < 20)); then
+    log "skip $name: ${left}s left in this call"
+    return
+  fi
+  log "start $name (timeout ${limit}s): $*"
+  local t0=$SECONDS
+  timeout -k 10 "$limit" "$@" 2>&1 | tee -a "$LOG"
+  log "end $name: rc=${PIPESTATUS[0]} (124: timed out) after $((SECONDS - t0))s"
+}
+
+sysinfo() {
+  {
+    date -u
+    nvidia-smi
+    python3 -c 'import jax; print(jax.__version__, jax.devices())'
+    python3 -m pip list 2>/dev/null | grep -Ei '^(jax|jaxlib|jax-cuda|flax|optax|orbax|chex|numpy|mujoco|brax|tyro|flashbax|scipy) '
+    nproc; free -g
+  } >"$OUT/sysinfo.txt" 2>&1
+  tail -n 20 "$OUT/sysinfo.txt"
+}
+
+# The paper protocol's trainer runs and result JSONs; $OUT gets one archive (its file limit).
+paper() {
+  step "benchmark --stage $1" $((END - SECONDS - 20)) python3 experiments/benchmark.py --stage "$1" \
+    --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data" "${@:2}"
+  (cd "$RUNS" && find results bench \( -name '*.json' -o -name '*.png' -o -name '*.md' \) 2>/dev/null \
+    | grep -v -e /checkpoints/ -e /demos/ -e /tensorboard/ | tar -czf "$OUT/paper_stage$1.tar.gz" -T -) 2>>"$LOG"
+  log "archived $(tar -tzf "$OUT/paper_stage$1.tar.gz" | grep -c 'json$') JSON files"
+}
+
+log "part=$part on $(hostname), OUT=$OUT"
+sysinfo
+case $part in
+  suite)
+    step env_throughput 170 python3 benchmarks/env_throughput.py --scenes desk ground \
+      --batches 32768 16384 4096 1024 --steps 20 --c-threads 16 --out "$OUT/env_gpu.json"
+    step train_dqn 150 python3 experiments/train_dqn.py --scene desk --n-demos 100 --dqn.num-envs 4096 \
+      --eval-rollouts 100 --out "$RUNS/dqn_gpu" --no-tensorboard
+    cp "$RUNS/dqn_gpu/result.json" "$OUT/dqn_gpu.json" 2>/dev/null
+    step eval_throughput 120 python3 benchmarks/eval_throughput.py --rollouts 1000 --scenes desk ground \
+      --out "$OUT/eval_gpu.json"
+    step train_throughput 110 python3 benchmarks/train_throughput.py --num-envs 1024 4096 --out "$OUT/train_gpu.json"
+    ;;
+  paper) paper all "${@:2}" ;;
+  paper1) paper 1 "${@:2}" ;;
+  paper2) paper 2 "${@:2}" ;;
+  *) log "unknown part $part (suite, paper, paper1, paper2)"; exit 2 ;;
+esac
+log "done"
