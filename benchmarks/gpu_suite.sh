@@ -3,9 +3,16 @@
 #
 #   bash benchmarks/gpu_suite.sh [suite | paper|paper1|paper2 [benchmark.py flags]]
 #
-# On the lent machine (no MuJoCo there; wheels from ../shared/tools/gpu-wheels carried as .whl/):
-#   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
-#     && export PYTHONPATH=$PWD/.site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache MPLBACKEND=Agg; bash benchmarks/gpu_suite.sh
+# The device tool sends the session's checkout plus the ignored paths named in `carry`, so the
+# wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg: 64 MiB per call) go
+# into an ignored .gpu/whl/, this script (if the checkout lacks it) into .gpu/overlay/, and the
+# command on the device is (carry [".gpu/whl", ".gpu/overlay"]):
+#   cp -r .gpu/overlay/. . && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+#     --target /tmp/site .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
+#     MPLBACKEND=Agg PYTHONUNBUFFERED=1; bash benchmarks/gpu_suite.sh suite
+# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: a following call on the
+# still-warm machine carries the copy benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/) and
+# unpacks it into /tmp/site (`tar -xzf .gpu/vla/minilm.tar.gz -C /tmp/site`) before `paper2`.
 #
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
 # 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
