@@ -33,6 +33,8 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax
+import numpy as np
 
 from mjxbench.agents import checkpoint as ckpt
 from mjxbench.demos.collect import CollectConfig
@@ -40,13 +42,15 @@ from mjxbench.demos.corpus import collect_corpus
 from mjxbench.demos.dataset import Dataset
 from mjxbench.demos.expert import ExpertConfig
 from mjxbench.envs import make
+from mjxbench.eval.evaluator import rollout_keys
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.scenes.corpus import CorpusConfig, generate_tasks
 from mjxbench.scenes.registry import get_task
 from mjxbench.vla import data as vdata
 from mjxbench.vla.policy import POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy
 from mjxbench.vla.policy import vla_params
-from mjxbench.vla.pretrain import corpus_frames, evaluate_heads
+from mjxbench.vla.flow_head import Normalizer
+from mjxbench.vla.pretrain import corpus_frames, evaluate_heads, heads_program
 from mjxbench.vla.train import TrainConfig, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
 
@@ -55,13 +59,13 @@ from collect_demos import Args as CollectArgs  # noqa: E402
 from collect_demos import collect_to_store  # noqa: E402
 
 METHODS = ("scratch", "full", "lora")
-STAGE_NAMES = ("corpus", "pretrain", "compare")
+STAGE_NAMES = ("corpus", "pretrain", "compare")  # "warmup" (compile the evaluation ahead) runs only when named
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     out: pathlib.Path = pathlib.Path("runs/pretrain")
-    stages: tuple[Literal["corpus", "pretrain", "compare"], ...] = STAGE_NAMES
+    stages: tuple[Literal["corpus", "warmup", "pretrain", "compare"], ...] = STAGE_NAMES
     corpus: CorpusConfig = CorpusConfig()
     episodes_per_task: int = 3  # successful expert episodes kept per generated task
     max_rounds: int = 6  # collection rounds per family at most (each runs every task per_task times)
@@ -153,6 +157,36 @@ def stage_pretrain(args: Args) -> pathlib.Path:
     return artifact
 
 
+def eval_setup(args: Args, variant):
+    """(VisionEnv of the scene, the chunked policy, the params every head shares: backbone, instruction)."""
+    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size)
+    policy = make_vla_policy(variant, replan_every(args), args.data.backbone,
+                             {"agent": args.image_size, "wrist": args.image_size})
+    shared = vla_params(None, env.task.instruction, args.data.backbone)
+    del shared["head"]
+    return env, policy, shared
+
+
+def stage_warmup(args: Args) -> None:
+    """Compile the comparison's evaluation program into the persistent cache (it depends on shapes only)."""
+    if args.eval_max_steps is None:
+        raise ValueError("--stages warmup needs --eval-max-steps (the default depends on the demonstrations); "
+                         "pass the same value to the compare stage")
+    variant = build_variant(args)
+    env, policy, shared = eval_setup(args, variant)
+    c = variant.config
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), Normalizer.identity(c.state_dim),
+                              Normalizer.identity(c.action_dim))
+    batch = (1 + len(args.methods) * len(args.n_demos)) * args.eval_rollouts
+    run, sharding, replicated = heads_program(env, policy, batch, args.eval_max_steps)
+    per_rollout = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (batch, *x.shape)), head)
+    keys = rollout_keys(args.eval_seed, np.arange(batch), "test")
+    t0 = time.perf_counter()
+    run.lower(jax.device_put(per_rollout, sharding), jax.device_put(keys, sharding),
+              jax.device_put(shared, replicated)).compile()
+    print(f"[warmup] compiled the evaluation of {batch} rollouts in {time.perf_counter() - t0:.0f}s")
+
+
 def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     variant = build_variant(args)
     base_head, base_meta = None, {}
@@ -186,11 +220,8 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
             conditions.append({"method": method, "n_demos": n, **_summary(trained)})
     if not args.evaluate:
         return None
-    sizes = {"agent": args.image_size, "wrist": args.image_size}
-    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size)
+    env, policy, shared = eval_setup(args, variant)
     replan = replan_every(args)
-    policy = make_vla_policy(variant, replan, args.data.backbone, sizes)
-    shared = {k: v for k, v in vla_params(base_head, env.task.instruction, args.data.backbone).items() if k != "head"}
     max_steps = args.eval_max_steps or min(2 * longest, env.episode_steps)
     results, eval_seconds = evaluate_heads(env, policy, heads, shared, args.eval_rollouts, seed=args.eval_seed,
                                            max_steps=max_steps)
@@ -218,6 +249,8 @@ def main(args: Args):
     t0 = time.perf_counter()
     if "corpus" in args.stages:
         stage_corpus(args)
+    if "warmup" in args.stages:
+        stage_warmup(args)
     pretrained = args.init
     if "pretrain" in args.stages and pretrained is None:
         pretrained = stage_pretrain(args)

@@ -78,22 +78,11 @@ def evaluate_heads(
     n_heads = len(heads)
     if n_heads < 1 or n_rollouts < 1:
         raise ValueError(f"evaluate_heads needs heads and rollouts; got {n_heads} heads, n_rollouts={n_rollouts}")
-    rollout = make_rollout(env, policy, max_steps, chunk_steps=check_every)
-
-    def one(head, key, rest):
-        return rollout({**rest, "head": head}, key)
-
     head_of = np.repeat(np.arange(n_heads), n_rollouts)
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *heads)
     per_rollout = jax.tree.map(lambda x: x[head_of], stacked)
     keys = rollout_keys(seed, np.tile(np.arange(n_rollouts), n_heads), "test")
-    batch = n_heads * n_rollouts
-    n_dev = devices_for(batch)
-    check_cpu_batch(batch, n_dev, "heads x eval rollouts")
-    sharding = batch_sharding(n_dev)
-    replicated = NamedSharding(sharding.mesh, PartitionSpec())
-    run = jax.jit(jax.vmap(one, in_axes=(0, 0, None)), in_shardings=(sharding, sharding, replicated),
-                  out_shardings=sharding)
+    run, sharding, replicated = heads_program(env, policy, n_heads * n_rollouts, max_steps, check_every)
     t0 = time.perf_counter()
     per_rollout, keys = jax.device_put((per_rollout, keys), sharding)
     out = jax.device_get(run(per_rollout, keys, jax.device_put(dict(shared), replicated)))
@@ -106,3 +95,24 @@ def evaluate_heads(
         res["per_rollout"] = {stage: np.asarray(out[stage])[rows].astype(bool).tolist() for stage in STAGES}
         results.append(res)
     return results, seconds
+
+
+def heads_program(env, policy, batch: int, max_steps: int, check_every: int | None = 25):
+    """-> (jitted run(heads per rollout, keys, shared), batch sharding, replicated sharding).
+
+    The heads are an argument, so the program depends only on the shapes: compiling it ahead
+    (``run.lower(...).compile()`` into the persistent cache) while the heads still train saves
+    that time at evaluation.
+    """
+    rollout = make_rollout(env, policy, max_steps, chunk_steps=check_every)
+
+    def one(head, key, rest):
+        return rollout({**rest, "head": head}, key)
+
+    n_dev = devices_for(batch)
+    check_cpu_batch(batch, n_dev, "heads x eval rollouts")
+    sharding = batch_sharding(n_dev)
+    replicated = NamedSharding(sharding.mesh, PartitionSpec())
+    run = jax.jit(jax.vmap(one, in_axes=(0, 0, None)), in_shardings=(sharding, sharding, replicated),
+                  out_shardings=sharding)
+    return run, sharding, replicated

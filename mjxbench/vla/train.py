@@ -206,10 +206,13 @@ def fit(
     val = validation_subset(val_batch, cfg.val_examples)
     jitted = jax.jit(make_chunk(variant, cfg))
     durations: list[float] = []
+    # Only the LoRA loss reads the frozen base; full fine-tuning trains a copy of it (the state), so
+    # it compiles to the same program as training from scratch on the same data (one cache entry).
+    frozen = base if cfg.lora_rank else None
 
     def timed_chunk(state):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(jitted(state, train_batch, val, base))
+        out = jax.block_until_ready(jitted(state, train_batch, val, frozen))
         durations.append(time.perf_counter() - t0)
         return out
 
