@@ -57,6 +57,7 @@ from mjxbench.vla.variants import make_policy_params, make_variant
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from collect_demos import Args as CollectArgs  # noqa: E402
 from collect_demos import collect_to_store  # noqa: E402
+from ship_policy import expected_rates  # noqa: E402
 
 METHODS = ("scratch", "full", "lora")
 STAGE_NAMES = ("corpus", "pretrain", "compare")  # "warmup" (compile the evaluation ahead) runs only when named
@@ -80,6 +81,7 @@ class Args:
     artifact: pathlib.Path | None = None  # where the pretrained head's artifact goes; None: <out>/pretrain/artifact
     scene: str = "desk"  # the paper scene of the fine-tuning comparison
     n_demos: tuple[int, ...] = (5, 10, 20)
+    collect_demos: int = 20  # demonstrations collected for the comparison (each count takes the first n)
     methods: tuple[Literal["scratch", "full", "lora"], ...] = METHODS
     finetune: TrainConfig = TrainConfig(steps=500)
     lora_rank: int = 16
@@ -195,7 +197,10 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         if restored.config != variant.config:
             raise ValueError(f"{pretrained} holds a head of config {restored.config}, this run builds "
                              f"{variant.config}; pass the --horizon it was pretrained with")
-    n_max = max(args.n_demos)
+    n_max = args.collect_demos
+    if max(args.n_demos) > n_max:
+        raise ValueError(f"--n-demos {args.n_demos} asks for more than --collect-demos {n_max} demonstrations")
+    # Every count uses the first n of one store, so the 5 demos are among the 20.
     store = CollectArgs(scene=args.scene, n=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
                         collect=CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps,
                                               image_size=args.image_size))
@@ -237,6 +242,10 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         "rows": rows, **provenance(args),
     }
     path = write_result_json(args.result or args.out / "comparison.json", payload)
+    if args.artifact is not None and args.eval_rollouts >= 4:
+        # The shipped head's CI check (tests/test_cli_smoke.py) replays its zero-shot rates here.
+        zero_shot = {"per_rollout": rows[0]["per_rollout"], "seed": args.eval_seed, "max_steps": max_steps}
+        (args.artifact / "expected.json").write_text(json.dumps(expected_rates(zero_shot, 4), indent=2) + "\n")
     pct = lambda b: f"{100 * b['rate']:.0f}% [{100 * b['ci'][0]:.0f}, {100 * b['ci'][1]:.0f}]"  # noqa: E731
     for row in rows:
         print(f"  {row['method']:>22} n={row['n_demos']:>2}: pickup {pct(row['pickup'])}  place {pct(row['place'])}"
