@@ -76,7 +76,7 @@ def desk():
     fake = DemoSteps.synthetic(env.n_joints, rows=8)
     placeholder = dqn.make_trainer(env, CONFIG, fake.select(fake.episode == 0), fake.select(fake.episode == 1))
     policy = switch_policy(make_expert(env), dqn.q_policy(env, placeholder.net, placeholder.encoder))
-    run = jax.jit(jax.vmap(make_rollout(env, policy, STEPS, record=True), in_axes=(None, 0)))
+    run = jax.jit(make_rollout(env, policy, STEPS, record=True))
     seeds = np.arange(N_DEMOS)
     blank = placeholder.params(jax.tree_util.tree_map(lambda a: a[0], jax.vmap(placeholder.init)(*dqn.run_keys(CONFIG, [0]))))
     outcome, traj = jax.device_get(run((False, blank), rollout_keys(0, seeds, "demonstration")))

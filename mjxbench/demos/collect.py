@@ -95,7 +95,7 @@ class Collector:
         # Rollouts are split across local devices (both CPU cores) when they divide the batch.
         check_cpu_batch(config.batch_size, devices_for(config.batch_size), "CollectConfig.batch_size")
         sharding = batch_sharding(devices_for(config.batch_size))
-        self._run = jax.jit(jax.vmap(rollout, in_axes=(None, 0)), in_shardings=(None, sharding), out_shardings=sharding)
+        self._run = jax.jit(rollout, in_shardings=(None, sharding), out_shardings=sharding)
 
     def batch(self, start: int) -> list[tuple[int, Episode | None]]:
         """Rollouts start .. start+batch_size-1 as (index, episode or None when it failed `require`)."""

@@ -1,4 +1,4 @@
-"""Batched evaluation: all rollouts as one jitted program (vmap over seeds, scan over time).
+"""Batched evaluation: all rollouts as one jitted program (scan over time of vmapped steps).
 
 Rollout i's initial state and noise come from its placement key (purpose, seed, i) alone
 (`mjxbench.envs.placements`; evaluations use the "test" stream): never from how other rollouts
@@ -55,64 +55,77 @@ def rollout_keys(seed: int, indices: np.ndarray, purpose: str = "test") -> jax.A
 
 def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, label=None,
                  chunk_steps=None):
-    """-> fn(params, key) -> per-rollout outcome dict, and with `record` the trajectory.
+    """-> fn(params, keys[B]) -> per-rollout outcome dict of [B] arrays, and with `record` the
+    trajectory ([B, max_steps, ...] leaves).
 
     The trajectory holds, per step, the observation the policy saw, its action, the metrics after
     the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
     (e.g. camera images rendered from the MJX data) and `label(carry, action)` if given (the
     action label a demonstration records, e.g. the expert's noiseless intention).
 
-    Without `record`, `chunk_steps` runs the episode in chunks of that many steps inside a
-    `lax.while_loop` that stops once the rollout has finished; under `vmap` the loop runs until
-    every rollout of the batch has (an expert finishes in ~60 of 300 steps). Step t always uses
-    the t-th of the same per-step keys, so the outcomes equal those of the full-length scan.
+    Without `record`, `chunk_steps` runs the episodes in chunks of that many steps inside a
+    `lax.while_loop` that stops once every rollout of the batch has finished (an expert finishes
+    in ~60 of 300 steps). Step t always uses the t-th of the same per-step keys, so the outcomes
+    equal those of the full-length scan.
+
+    The batch is vmapped inside the loops (reset, policy and env step each), not around them:
+    vmapping a while_loop of scans makes JAX re-batch every nested loop body to a fixpoint, which
+    doubled the trace time of this program (desk, 50 rollouts: 10.1 s -> 4.5 s, same outcomes).
     """
     if record and chunk_steps is not None:
         raise ValueError("record=True needs the full-length scan (fixed-shape trajectories); pass chunk_steps=None.")
     chunk = int(chunk_steps or max_steps)
     n_chunks = -(-max_steps // chunk)
+    reset, step = jax.vmap(env.reset), jax.vmap(env.step)
+    init = jax.vmap(policy.init, in_axes=(None, 0, 0))
+    apply = jax.vmap(policy.apply, in_axes=(None, 0, 0, 0))
+    # After an episode ends (or past max_steps, in a padded last chunk) its state is held, so
+    # latched metrics stay as they were.
+    hold_finished = jax.vmap(lambda hold, new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(hold, o, n), new, old))
 
-    def rollout(params, key):
+    def rollout(params, keys):
         def body(c, xs):
             state, carry, length, finished = c
             k, t = xs
-            action, carry = policy.apply(params, state.obs, carry, k)
-            next_state = env.step(state, action)
-            # After the episode ends (or past max_steps, in a padded last chunk) the state is held,
-            # so latched metrics stay as they were.
+            action, carry = apply(params, state.obs, carry, k)
             hold = finished | (t >= max_steps)
-            next_state = jax.tree_util.tree_map(lambda new, old: jnp.where(hold, old, new), next_state, state)
+            next_state = hold_finished(hold, step(state, action), state)
             done_now = (next_state.done > 0) | (next_state.metrics["align"] > 0)
             length = jnp.where(hold, length, length + 1)
             out = None
             if record:
                 out = {"obs": state.obs, "action": action, "metrics": next_state.metrics, "valid": ~finished}
                 if observe is not None:
-                    out["observed"] = observe(state)
+                    out["observed"] = jax.vmap(observe)(state)
                 if label is not None:
-                    out["label"] = label(carry, action)
+                    out["label"] = jax.vmap(label)(carry, action)
             return (next_state, carry, length, finished | done_now), out
 
-        k_reset, k_init, k_run = jax.random.split(key, 3)
-        state = env.reset(k_reset)
-        carry = policy.init(params, state.obs, k_init)
+        def split(ks, n):  # [B] keys -> [n, B] keys, each rollout's split as it would be alone
+            return jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, n))(ks), 1, 0)
+
+        k_reset, k_init, k_run = split(keys, 3)
+        state = reset(k_reset)
+        carry = init(params, state.obs, k_init)
         # split(k, n)[t] does not depend on n, so padding to whole chunks keeps step t's key.
-        keys = jax.random.split(k_run, n_chunks * chunk)
+        step_keys = split(k_run, n_chunks * chunk)
         steps = jnp.arange(n_chunks * chunk, dtype=jnp.int32)
-        init = (state, carry, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+        batch = keys.shape[0]
+        init_c = (state, carry, jnp.zeros((batch,), jnp.int32), jnp.zeros((batch,), bool))
         traj = None
         if n_chunks == 1:
-            final, traj = jax.lax.scan(body, init, (keys, steps))
+            final, traj = jax.lax.scan(body, init_c, (step_keys, steps))
+            traj = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, 1), traj)
         else:
-            keys = keys.reshape(n_chunks, chunk, *keys.shape[1:])
+            step_keys = step_keys.reshape(n_chunks, chunk, *step_keys.shape[1:])
             steps = steps.reshape(n_chunks, chunk)
 
             def run_chunk(wc):
                 i, c = wc
-                return i + 1, jax.lax.scan(body, c, (keys[i], steps[i]))[0]
+                return i + 1, jax.lax.scan(body, c, (step_keys[i], steps[i]))[0]
 
             _, final = jax.lax.while_loop(
-                lambda wc: (wc[0] < n_chunks) & ~wc[1][3], run_chunk, (jnp.zeros((), jnp.int32), init)
+                lambda wc: (wc[0] < n_chunks) & ~jnp.all(wc[1][3]), run_chunk, (jnp.zeros((), jnp.int32), init_c)
             )
         state, _, length, _ = final
         m = state.metrics
@@ -148,8 +161,7 @@ class Evaluator:
         # Each device gets an equal share of a chunk; pad the chunk up to a multiple of devices.
         self.chunk = int(np.ceil(chunk / n_dev) * n_dev)
         check_cpu_batch(self.chunk, n_dev, "EvalConfig.chunk_size")
-        rollout = make_rollout(env, policy, self.max_steps, chunk_steps=config.check_every)
-        batched = jax.vmap(rollout, in_axes=(None, 0))
+        batched = make_rollout(env, policy, self.max_steps, chunk_steps=config.check_every)
         sharding = batch_sharding(n_dev)
         self.mesh = sharding.mesh
         self._replicated = NamedSharding(sharding.mesh, PartitionSpec())

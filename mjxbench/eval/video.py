@@ -13,7 +13,7 @@ from mjxbench.eval.evaluator import make_rollout, rollout_keys
 
 def _record_states(env, policy, params, n: int, seed: int, max_steps: int):
     observe = lambda s: {"qpos": s.data.qpos, "mocap_pos": s.data.mocap_pos, "mocap_quat": s.data.mocap_quat}  # noqa: E731
-    run = jax.jit(jax.vmap(make_rollout(env, policy, max_steps, record=True, observe=observe), in_axes=(None, 0)))
+    run = jax.jit(make_rollout(env, policy, max_steps, record=True, observe=observe))
     outcome, traj = jax.device_get(run(params, rollout_keys(seed, np.arange(n))))
     return outcome, traj["observed"], traj["valid"]
 
