@@ -58,7 +58,7 @@ def main(args: Args) -> list[dict]:
     train, val = fake.select(fake.episode == 0), fake.select(fake.episode == 1)
     rows = []
     for n_env in args.num_envs:
-        config = DQNConfig(alphas=(1.0,), chunk=args.chunk, offline_updates=args.chunk, online_iterations=args.chunk,
+        config = DQNConfig(alphas=(1.0,), steps_per_chunk=args.chunk, offline_updates=args.chunk, online_iterations=args.chunk,
                            num_envs=n_env, updates_per_iteration=args.updates_per_iteration, batch_size=args.batch_size,
                            buffer_size=max(10_000, 4 * n_env * args.chunk))
         trainer = make_trainer(env, config, train, val)

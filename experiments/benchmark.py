@@ -5,19 +5,19 @@
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage 1 --checkpoints checkpoints/  # also rebuild the shipped policies
 
-Stage 1 (Table 1 as the paper ran it): --demos scripted-expert demonstrations of the desk scene
+Stage 1 (Table 1 as the paper ran it): --n-demos scripted-expert demonstrations of the desk scene
 driven in joint_delta (the demonstration placement stream), then on the SAME demonstrations the
 MLP (regression, acting on the joint lattice), the DQN and the hierarchical agent, each evaluated
-on the same --rollouts perturbed test placements and the fixed placement. Stage 2: the three VLA
-variants per scene through experiments/finetune_flow_head.py (--demos-desk / --demos-ground
+on the same --eval-rollouts perturbed test placements and the fixed placement. Stage 2: the three VLA
+variants per scene through experiments/finetune_flow_head.py (--n-demos-desk / --n-demos-ground
 demonstrations with images). Every trainer's own main runs with its own defaults except what is
 set here; each writes its run under <runs>/, and its result JSON (config, seeds, git revision,
 versions, placement stream) is copied to <out>/table1/ or <out>/table2/, after which
 <out>/README.md's tables are regenerated (python -m mjxbench.eval.report <out>).
 
 With --checkpoints DIR each trained policy's artifact is copied to DIR/<scene>_<family>/ beside
-an expected.json for tests/test_cli_smoke.py: the rates it must reproduce on --check-rollouts
-test placements (the 95% interval measured on --rollouts placements, widened to the interval
+an expected.json for tests/test_cli_smoke.py: the rates it must reproduce on --ci-rollouts
+test placements (the 95% interval measured on --eval-rollouts placements, widened to the interval
 of the few-placement measurement itself if that falls outside it).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
 """
@@ -34,12 +34,8 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-import collect_demos
-import evaluate
-import finetune_flow_head
-import train_dqn
-import train_mlp
 from mjxbench.agents.checkpoint import run_cli
+from mjxbench.commands import collect_demos, evaluate, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
 from mjxbench.demos.filters import SmoothingConfig
@@ -60,11 +56,11 @@ class Args:
     runs: pathlib.Path = pathlib.Path("runs/benchmark")  # trainer run directories (checkpoints, curves)
     data: pathlib.Path = pathlib.Path("data/benchmark")  # demonstration stores (reused by a rerun)
     checkpoints: pathlib.Path | None = None  # also ship the trained policies here (checkpoints/)
-    rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
-    check_rollouts: int = 6  # test placements CI replays per shipped policy
-    demos: int = 100  # Stage I desk demonstrations (the paper's)
-    demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
-    demos_ground: int = 200
+    eval_rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
+    ci_rollouts: int = 6  # test placements CI replays per shipped policy
+    n_demos: int = 100  # Stage I desk demonstrations (the paper's)
+    n_demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
+    n_demos_ground: int = 200
     scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl")  # Stage I rows
@@ -79,13 +75,13 @@ def quick(args: Args) -> Args:
     defaults = Args()
     where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
              if getattr(args, name) == getattr(defaults, name)}
-    return dataclasses.replace(args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
+    return dataclasses.replace(args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2,
                                scenes=("desk",))
 
 
 def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
     """(trainer main, its Args) per Table 1 row; --quick shortens only the training budgets."""
-    common = dict(scene="desk", demos=demos, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False)
+    common = dict(scene="desk", demos=demos, eval_rollouts=args.eval_rollouts, resume=args.resume, tensorboard=False)
     # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
     # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
     # demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
@@ -93,8 +89,8 @@ def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
                          bc=BCConfig(smoothing=SmoothingConfig(window=5, passes=1)), out=args.runs / "mlp")
     dqn = train_dqn.Args(**common, agent="dqn", out=args.runs / "dqn")
     if args.quick:
-        mlp = dataclasses.replace(mlp, bc=dataclasses.replace(mlp.bc, fit=FitConfig(steps=200, eval_every=100)))
-        dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4))
+        mlp = dataclasses.replace(mlp, bc=dataclasses.replace(mlp.bc, fit=FitConfig(steps=200, steps_per_chunk=100)))
+        dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4))
     runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
             "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / "hrl"))}
     unknown = set(args.agents) - set(runs)
@@ -105,7 +101,7 @@ def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
 
 def stage1(args: Args) -> list[pathlib.Path]:
     demos = collect_demos.collect_to_store(collect_demos.Args(
-        scene="desk", n=args.demos, out=args.data / f"desk{args.demos}_joint_delta", action_space="joint_delta"))
+        scene="desk", n_demos=args.n_demos, out=args.data / f"desk{args.n_demos}_joint_delta", action_space="joint_delta"))
     written = []
     for name, (main, run_args) in stage1_runs(args, demos).items():
         result = finished(run_args) if args.reuse else None
@@ -135,9 +131,9 @@ def finished(run_args) -> dict | None:
 def stage2(args: Args) -> list[pathlib.Path]:
     written = []
     for scene in args.scenes:
-        n = args.demos_desk if scene == "desk" else args.demos_ground
+        n = args.n_demos_desk if scene == "desk" else args.n_demos_ground
         for variant in args.variants:
-            run_args = finetune_flow_head.Args(scene=scene, variant=variant, n_demos=n, eval_rollouts=args.rollouts,
+            run_args = finetune_flow_head.Args(scene=scene, variant=variant, n_demos=n, eval_rollouts=args.eval_rollouts,
                                                out=args.runs / f"{scene}_{variant}", resume=args.resume,
                                                tensorboard=False)
             if args.quick:
@@ -163,13 +159,13 @@ def ship(args: Args, source: pathlib.Path, result: dict) -> pathlib.Path:
     shutil.copytree(source, dest)
     # The episode length the trainer evaluated with (150 desk steps), not the env's longer default.
     max_steps = result["config"]["episode_steps"]
-    check = evaluate.main(evaluate.Args(policy=str(dest), rollouts=args.check_rollouts, seed=0, max_steps=max_steps))
-    expected = {"rollouts": args.check_rollouts, "seed": 0, "max_steps": max_steps, "perturbation": "paper"}
+    check = evaluate.main(evaluate.Args(policy=str(dest), eval_rollouts=args.ci_rollouts, eval_seed=0, eval_max_steps=max_steps))
+    expected = {"rollouts": args.ci_rollouts, "seed": 0, "max_steps": max_steps, "perturbation": "paper"}
     for stage in STAGES:
         lo, hi = result[stage]["ci"]
         rate = check[stage]["rate"]
         if not lo <= rate <= hi:  # a few placements can land outside the 50-placement interval
-            lo, hi = wilson_interval(check[stage]["successes"], args.check_rollouts)
+            lo, hi = wilson_interval(check[stage]["successes"], args.ci_rollouts)
         expected[stage] = [float(lo), float(hi)]
         expected[f"{stage}_measured"] = {"few": rate, "rollouts": result[stage]}
     (dest / "expected.json").write_text(json.dumps(expected, indent=2) + "\n")

@@ -1,59 +1,14 @@
 """Collect scripted-expert demonstrations into an episode store (resumable).
 
-    python experiments/collect_demos.py --scene desk --n 100 --out data/desk100 [--image-size 64]
+    python experiments/collect_demos.py --scene desk --n-demos 100 --out data/desk100 [--collect.image-size 64]
 
 Interrupt it at any time: rerunning the same command continues after the last complete episode,
 and the store never holds a half-written episode that a reader would accept.
 """
 
-import dataclasses
-import time
-from pathlib import Path
-
 import tyro
-from tqdm import tqdm
 
-import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-from mjxbench.demos.collect import CollectConfig, Collector, scene_config
-from mjxbench.demos.dataset import Dataset, EpisodeWriter
-from mjxbench.demos.expert import ExpertConfig, make_expert
-from mjxbench.envs import make
-
-
-@dataclasses.dataclass(frozen=True)
-class Args:
-    scene: str = "desk"
-    n: int = 20
-    out: Path = Path("data/desk20")
-    action_space: str = "ee_delta"
-    perturbation: str = "paper"
-    collect: CollectConfig = CollectConfig()
-    expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
-
-
-def collect_to_store(args: Args) -> Path:
-    env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)
-    collector = Collector(env, make_expert(env, args.expert), None, args.collect)
-    config = {**scene_config(env, args.collect), "expert": dataclasses.asdict(args.expert)}
-    with EpisodeWriter(args.out, args.scene, config) as writer:
-        done = len(writer.completed)
-        # Rollout indices are the episodes' seeds: continue after the last stored one.
-        start = Dataset(args.out)[-1].seed + 1 if done else 0
-        if done >= args.n:
-            print(f"{args.out} already holds {done} episodes")
-            return args.out
-        t0, frames = time.perf_counter(), 0
-        with tqdm(total=args.n, initial=done, desc=f"{args.scene} demos", unit="ep") as bar:
-            for episode in collector.episodes(args.n - done, start=start):
-                writer.write(episode)
-                frames += episode.length
-                bar.update(1)
-                bar.set_postfix(frames=frames)
-        seconds = time.perf_counter() - t0
-    print(f"wrote {args.n - done} episodes ({frames} frames) to {args.out} in {seconds:.0f}s "
-          f"({(args.n - done) / seconds:.2f} episodes/s, {frames / seconds:.0f} frames/s incl. compile)")
-    return args.out
-
+from mjxbench.commands.collect_demos import Args, collect_to_store
 
 if __name__ == "__main__":
     collect_to_store(tyro.cli(Args))

@@ -1,6 +1,6 @@
 """Evaluate a policy on a scene under the paper's protocol (50 perturbed test placements by default).
 
-    python experiments/evaluate.py --policy expert [--scene desk] [--rollouts 50] [--seed 0]
+    python experiments/evaluate.py --policy expert [--scene desk] [--eval-rollouts 50] [--eval-seed 0]
     python experiments/evaluate.py --policy runs/dqn/artifact          # any trained policy artifact
     python experiments/evaluate.py --policy dqn --checkpoint runs/dqn    # a run (or checkpoint) by family
         [--out results/desk_dqn.json] [--video results/desk_dqn.mp4]
@@ -9,71 +9,9 @@ Placements come from the "test" stream (mjxbench.envs.placements), never one a d
 or a model selection used; the result JSON records it.
 """
 
-import dataclasses
-import time
-from pathlib import Path
-
 import tyro
 
-import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-from mjxbench.envs import make
-from mjxbench.eval.evaluator import EvalConfig, Evaluator
-from mjxbench.eval.loading import BUILTIN, artifact_path
-from mjxbench.eval.report import format_result_row
-from mjxbench.policies import artifact
-from mjxbench.provenance import provenance, write_result_json
-
-
-@dataclasses.dataclass(frozen=True)
-class Args:
-    scene: str | None = None  # default: the artifact's scene, or desk for a built-in policy
-    policy: str = "expert"  # expert | random | noop | mlp | dqn | hrl | flow (with --checkpoint) | artifact path
-    checkpoint: Path | None = None
-    rollouts: int = 50
-    seed: int = 0  # of the test placement stream
-    perturbation: str = "paper"
-    max_steps: int | None = None
-    chunk_size: int | None = None
-    out: Path | None = None
-    video: Path | None = None
-    video_rollouts: int = 2
-
-
-def main(args: Args) -> dict:
-    with artifact_path(args.policy, args.checkpoint) as path:
-        if path is None:
-            env = make(args.scene or "desk", action_space="ee_delta", perturbation=args.perturbation)
-            policy, params, spec = BUILTIN[args.policy](env), None, None
-        else:
-            spec = artifact.read_spec(path)
-            env = make(args.scene or spec.scene, action_space=spec.action_space, perturbation=args.perturbation)
-            env = artifact.env_for(path, env)  # e.g. the cameras a vision policy was trained on
-            policy, params = artifact.load(path, env)
-    cfg = EvalConfig(n_rollouts=args.rollouts, seed=args.seed, max_steps=args.max_steps, chunk_size=args.chunk_size)
-    t0 = time.perf_counter()
-    evaluator = Evaluator(env, policy, cfg)
-    result = evaluator.evaluate(params)
-    result.update(
-        policy=args.policy if spec is None else spec.family,
-        checkpoint=str(args.checkpoint) if args.checkpoint else None,
-        artifact=None if spec is None else {"path": str(spec.path), "family": spec.family, "command": spec.command,
-                                            "git_rev": spec.provenance.get("git_rev"), "sha256": spec.params["sha256"]},
-        wall_seconds=time.perf_counter() - t0,
-        compile_seconds=evaluator.compile_seconds,
-        **provenance(args),
-    )
-    print(format_result_row(result))
-    if args.video is not None:
-        from mjxbench.eval.video import write_rollout_video
-
-        write_rollout_video(env, policy, params, args.video, n=args.video_rollouts, seed=args.seed,
-                            max_steps=evaluator.max_steps)
-        print(f"wrote {args.video}")
-    if args.out is not None:
-        write_result_json(args.out, result)
-        print(f"wrote {args.out}")
-    return result
-
+from mjxbench.commands.evaluate import Args, main
 
 if __name__ == "__main__":
     main(tyro.cli(Args))

@@ -1,6 +1,6 @@
 """Build both scenes, evaluate the scripted expert and the random/no-op baselines, print a summary.
 
-    python experiments/quickstart.py [--rollouts 8] [--out runs/quickstart.json]
+    python experiments/quickstart.py [--eval-rollouts 8] [--out runs/quickstart.json]
 """
 
 import dataclasses
@@ -19,8 +19,8 @@ from mjxbench.provenance import provenance, write_result_json
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    rollouts: int = 8
-    seed: int = 0
+    eval_rollouts: int = 8
+    eval_seed: int = 0  # of the test placement stream
     scenes: tuple[str, ...] = ("desk", "ground")
     out: Path = Path("runs/quickstart.json")
 
@@ -34,7 +34,7 @@ def main(args: Args) -> None:
               f"{env.task.n_substeps} x {env.task.sim_dt}s substeps per {env.task.ctrl_dt}s step")
         for name, policy in (("expert", make_expert(env)), ("random", random_policy(env)), ("noop", noop_policy(env))):
             t0 = time.perf_counter()
-            result = Evaluator(env, policy, EvalConfig(n_rollouts=args.rollouts, seed=args.seed)).evaluate(None)
+            result = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)).evaluate(None)
             result.update(policy=name, wall_seconds=time.perf_counter() - t0)
             result.pop("per_rollout")
             rows.append(result)

@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, on for every command that imports mjxbench.
 
 MJX programs take tens of seconds to compile on CPU; with the cache a second run of the same
-command loads them instead (`quickstart.py --rollouts 4` on an idle 2-core machine: 3 min 28 s
+command loads them instead (`quickstart.py --eval-rollouts 4` on an idle 2-core machine: 3 min 28 s
 cold, 1 min 36 s warm, 15 s per evaluation). One place decides the directory:
 
 - ``MJXBENCH_CACHE_DIR`` unset: ``~/.cache/mjxbench/jax``.

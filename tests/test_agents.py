@@ -26,9 +26,9 @@ from mjxbench.policies import Policy
 
 STEPS = 70  # the joint_delta expert has the panel lifted by ~45 steps
 N_DEMOS, N_EVAL = 8, 8
-CONFIG = dqn.DQNConfig(alphas=(1.0,), offline_updates=600, chunk=100, num_envs=2, batch_size=64, buffer_size=256,
+CONFIG = dqn.DQNConfig(alphas=(1.0,), offline_updates=600, steps_per_chunk=100, num_envs=2, batch_size=64, buffer_size=256,
                        eps_decay=10)
-ONLINE = dataclasses.replace(CONFIG, chunk=2, online_iterations=4)
+ONLINE = dataclasses.replace(CONFIG, steps_per_chunk=2, online_iterations=4)
 
 
 def switch_policy(expert: Policy, agent: Policy) -> Policy:
@@ -127,7 +127,7 @@ def test_q_values_move_toward_td_target(desk):
     before = td_error(state)
     # With no target update (period > updates) and no double-Q the TD target is a fixed
     # regression target, so the error against it must fall.
-    frozen = dataclasses.replace(CONFIG, chunk=300, offline_updates=300, target_period=1000, margin_weight=0.0,
+    frozen = dataclasses.replace(CONFIG, steps_per_chunk=300, offline_updates=300, target_period=1000, margin_weight=0.0,
                                  double_q=False)
     trainer = dqn.make_trainer(desk["env"], frozen, desk["train"], desk["val"])
     state, _ = jax.jit(jax.vmap(trainer.offline, in_axes=(0, None, None)))(state, trainer.demo, trainer.val)
@@ -135,7 +135,7 @@ def test_q_values_move_toward_td_target(desk):
 
 
 def test_bc_loss_falls_and_overfits(desk):
-    problem = mlp_bc.make_bc(desk["train"], desk["val"], mlp_bc.BCConfig(fit=mlp_bc.FitConfig(steps=1500, eval_every=100)))
+    problem = mlp_bc.make_bc(desk["train"], desk["val"], mlp_bc.BCConfig(fit=mlp_bc.FitConfig(steps=1500, steps_per_chunk=100)))
     _, curves = mlp_bc.fit_seeds(problem.fitter, problem.train, problem.val, [0, 1])
     train_loss = np.asarray(curves["train_loss"])
     assert np.all(train_loss[-1] < 0.3 * train_loss[0])
@@ -202,7 +202,7 @@ def test_run_resumable_refuses_to_overwrite(tmp_path):
 
 
 def test_hrl_heads_train_separately_and_high_level_learns_phase(desk):
-    agent = hrl.make_hrl(desk["env"], hrl.HRLConfig(subgoal_fit=mlp_bc.FitConfig(steps=600, eval_every=100)),
+    agent = hrl.make_hrl(desk["env"], hrl.HRLConfig(subgoal_fit=mlp_bc.FitConfig(steps=600, steps_per_chunk=100)),
                          dataclasses.replace(CONFIG, offline_updates=100), desk["train"], desk["val"])
     assert agent.subgoal_history["val_phase_accuracy"][-1] > 0.9
     trainer = agent.trainer
@@ -219,9 +219,9 @@ def test_hrl_heads_train_separately_and_high_level_learns_phase(desk):
 def test_config_errors_name_the_value():
     with pytest.raises(ValueError, match="alphas"):
         dqn.DQNConfig(alphas=(0.0,))
-    with pytest.raises(ValueError, match="offline_updates=150 must be >= 0 and a multiple of chunk=100"):
+    with pytest.raises(ValueError, match="offline_updates=150 must be >= 0 and a multiple of steps_per_chunk=100"):
         dqn.DQNConfig(offline_updates=150)
-    with pytest.raises(ValueError, match="steps=150 must be a multiple of eval_every=100"):
+    with pytest.raises(ValueError, match="steps=150 must be a multiple of steps_per_chunk=100"):
         mlp_bc.FitConfig(steps=150)
 
 

@@ -23,7 +23,7 @@ from mjxbench.eval.evaluator import EvalConfig
 from mjxbench.policies import ArtifactError, artifact, load, read_spec, save
 from mjxbench.policies.export import export_run, recipe
 
-CONFIG = dqn.DQNConfig(alphas=(1.0, 10.0), offline_updates=20, chunk=10, batch_size=32, hidden=(32, 32))
+CONFIG = dqn.DQNConfig(alphas=(1.0, 10.0), offline_updates=20, steps_per_chunk=10, batch_size=32, hidden=(32, 32))
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_load_refuses_other_scene_space_observations_and_damage(joint_env, steps
 
 def test_mlp_and_hrl_artifacts_round_trip(joint_env, steps, tmp_path):
     train, val = steps
-    bc = mlp_bc.BCConfig(hidden=(16, 16), fit=mlp_bc.FitConfig(steps=10, eval_every=10))
+    bc = mlp_bc.BCConfig(hidden=(16, 16), fit=mlp_bc.FitConfig(steps=10, steps_per_chunk=10))
     problem = mlp_bc.make_bc(train, val, bc)
     fit_state = jax.tree_util.tree_map(lambda a: a[0], mlp_bc.fit_seeds(problem.fitter, problem.train, problem.val, [0])[0])
     ee_env = make("desk", action_space="ee_delta")
@@ -158,7 +158,7 @@ def test_mlp_and_hrl_artifacts_round_trip(joint_env, steps, tmp_path):
     with pytest.raises(ArtifactError, match="acting in 'joint_delta'"):
         load(path, ee_env)
 
-    config = hrl.HRLConfig(subgoal_hidden=(16, 16), subgoal_fit=mlp_bc.FitConfig(steps=10, eval_every=10))
+    config = hrl.HRLConfig(subgoal_hidden=(16, 16), subgoal_fit=mlp_bc.FitConfig(steps=10, steps_per_chunk=10))
     agent = hrl.make_hrl(joint_env, config, CONFIG, train, val)
     q = agent.trainer.params(agent.trainer.init(jax.random.PRNGKey(0), 1.0))
     path = save(tmp_path / "hrl", family="hrl", params=q, config=hrl.artifact_config(agent, CONFIG, config), env=joint_env)

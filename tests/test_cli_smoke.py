@@ -21,9 +21,9 @@ from pathlib import Path
 
 import pytest
 
+from mjxbench.commands import evaluate
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-import evaluate  # noqa: E402
 
 REQUIRED = {"scene", "policy", "n_rollouts", "seed", "stream", "pickup", "place", "align", "episode_length",
             "peak_force", "config", "git_rev", "versions", "tolerances"}
@@ -33,12 +33,12 @@ CHECKPOINTS = ROOT / "checkpoints"
 
 def test_expert_smoke_evaluation_writes_the_result_schema(tmp_path, capsys):
     out = tmp_path / "expert.json"
-    evaluate.main(evaluate.Args(scene="desk", policy="expert", rollouts=2, max_steps=100, out=out))
+    evaluate.main(evaluate.Args(scene="desk", policy="expert", eval_rollouts=2, eval_max_steps=100, out=out))
     result = json.loads(out.read_text())
     assert REQUIRED <= set(result)
     assert result["stream"] == {"purpose": "test", "seed": 0}
     assert result["pickup"]["rate"] == 1.0 and result["align"]["rate"] == 1.0
-    assert len(result["pickup"]["ci"]) == 2 and result["config"]["rollouts"] == 2
+    assert len(result["pickup"]["ci"]) == 2 and result["config"]["eval_rollouts"] == 2
     assert "| pickup | 100.0% |" in capsys.readouterr().out
 
 
@@ -67,8 +67,8 @@ def test_shipped_policies_reproduce_their_rates(shipped):
     assert (shipped / "artifact.json").is_file(), f"{shipped} holds no artifact.json"
     assert expected_file.is_file(), f"{shipped} has no expected.json to check it against"
     expected = json.loads(expected_file.read_text())
-    result = evaluate.main(evaluate.Args(policy=str(shipped), rollouts=expected["rollouts"], seed=expected["seed"],
-                                         max_steps=expected.get("max_steps"),
+    result = evaluate.main(evaluate.Args(policy=str(shipped), eval_rollouts=expected["rollouts"], eval_seed=expected["seed"],
+                                         eval_max_steps=expected.get("max_steps"),
                                          perturbation=expected.get("perturbation", "paper")))
     assert result["stream"] == {"purpose": "test", "seed": expected["seed"]}
     outside = {s: (result[s]["rate"], expected[s]) for s in STAGES
@@ -88,7 +88,7 @@ def _trainer(args, **popen):
 def test_tiny_trained_policy_survives_sigterm_and_evaluates_from_its_artifact(tmp_path):
     out = tmp_path / "run"
     args = ["--out", str(out), "--n-demos", "2", "--episode-steps", "100", "--eval-rollouts", "2", "--fixed-rollouts", "1",
-            "--bc.hidden", "32", "32", "--bc.fit.steps", "4000", "--bc.fit.eval-every", "20", "--checkpoint-every", "5"]
+            "--bc.hidden", "32", "32", "--bc.fit.steps", "4000", "--bc.fit.steps-per-chunk", "20", "--checkpoint-every", "5"]
     proc = _trainer(args)
     deadline = time.monotonic() + 900
     while not any(p.name.isdigit() for p in (out / "checkpoints").glob("*")) and proc.poll() is None:
@@ -111,9 +111,9 @@ def test_tiny_trained_policy_survives_sigterm_and_evaluates_from_its_artifact(tm
 
     # The artifact reproduces the trainer's own test numbers (same placements, same steps).
     recorded = json.loads((artifact_dir / "artifact.json").read_text())["extra"]["test"]
-    result = evaluate.main(evaluate.Args(policy=str(artifact_dir), rollouts=2, max_steps=100))
+    result = evaluate.main(evaluate.Args(policy=str(artifact_dir), eval_rollouts=2, eval_max_steps=100))
     assert result["policy"] == "mlp" and result["artifact"]["path"] == str(artifact_dir)
     assert {s: result[s]["rate"] for s in STAGES} == {s: recorded[s] for s in STAGES}
     # --policy NAME --checkpoint: the run's training checkpoint exported on the fly gives the same.
-    again = evaluate.main(evaluate.Args(policy="mlp", checkpoint=out / "checkpoints", rollouts=2, max_steps=100))
+    again = evaluate.main(evaluate.Args(policy="mlp", checkpoint=out / "checkpoints", eval_rollouts=2, eval_max_steps=100))
     assert again["per_rollout"] == result["per_rollout"]

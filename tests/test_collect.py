@@ -1,19 +1,16 @@
 """Demonstration collection on the real desk scene: both action labels, images, resumable store."""
 
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
+from mjxbench.commands import collect_demos
 from mjxbench.demos import expert as ex
 from mjxbench.demos.collect import CollectConfig, Collector, joint_delta_labels
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs import make
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import collect_demos  # noqa: E402
 
 CFG = CollectConfig(batch_size=2, max_steps=100, image_size=16)
 NOISY = collect_demos.Args().expert  # the collection CLI's default: action noise and waypoint jitter
@@ -102,13 +99,13 @@ def test_joint_labels_explain_joint_motion(env):
 
 def test_store_resumes_where_it_stopped(tmp_path):
     out = tmp_path / "desk"
-    args = collect_demos.Args(scene="desk", n=2, out=out, collect=CollectConfig(batch_size=2, max_steps=100))
+    args = collect_demos.Args(scene="desk", n_demos=2, out=out, collect=CollectConfig(batch_size=2, max_steps=100))
     collect_demos.collect_to_store(args)
     first = [(ep.seed, ep["obs/joints"].sum()) for ep in Dataset(out)]
-    collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "n": 3}))
+    collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "n_demos": 3}))
     ds = Dataset(out)
     assert len(ds) == 3
     assert [(ep.seed, ep["obs/joints"].sum()) for ep in ds][:2] == first
     assert ds[2].seed > ds[1].seed
     with pytest.raises(ValueError, match="scene|config"):
-        collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "scene": "ground", "n": 4}))
+        collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "scene": "ground", "n_demos": 4}))

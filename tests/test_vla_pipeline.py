@@ -1,7 +1,6 @@
 """VLA pipeline on real rendered desk demos: feature cache, chunks, training, LoRA, evaluation, errors."""
 
 import shutil
-import sys
 from pathlib import Path
 
 import jax
@@ -10,6 +9,7 @@ import pytest
 from flax import traverse_util
 
 from mjxbench.agents.checkpoint import CheckpointError
+from mjxbench.commands import finetune_flow_head
 from mjxbench.demos.collect import CollectConfig, Collector
 from mjxbench.demos.dataset import Dataset, Episode, EpisodeWriter
 from mjxbench.envs import make
@@ -29,9 +29,6 @@ from mjxbench.vla.policy import (
 )
 from mjxbench.vla.train import TrainConfig, check_lora_rank, fit, init_train_state
 from mjxbench.vla.variants import make_policy_params, make_variant
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import finetune_flow_head  # noqa: E402
 
 pytestmark = pytest.mark.slow  # collects demos and compiles the evaluator with the backbone inside
 

@@ -66,7 +66,7 @@ class DQNConfig:
     hidden: tuple[int, ...] = (256, 256)  # two hidden layers + output: the paper's 3 layers
     dueling: bool = False
     double_q: bool = True
-    lr: float = 5e-4  # the paper's
+    learning_rate: float = 5e-4  # the paper's
     gamma: float = 0.97
     alphas: tuple[float, ...] = (1.0, 10.0)  # reward scales tuned on held-out demonstrations
     margin: float = 0.8
@@ -74,7 +74,7 @@ class DQNConfig:
     batch_size: int = 128
     target_period: int = 250  # gradient updates between hard target-network copies
     max_grad_norm: float = 10.0
-    chunk: int = 100  # offline updates / online iterations per jitted chunk
+    steps_per_chunk: int = 100  # offline updates / online iterations per jitted chunk
     offline_updates: int = 2000
     online_iterations: int = 0  # each: one step of every env, then `updates_per_iteration` updates
     num_envs: int = 8
@@ -95,15 +95,15 @@ class DQNConfig:
             raise ValueError(f"alphas={self.alphas} must be a non-empty tuple of values > 0 (R = -alpha * D)")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma={self.gamma} must be in (0, 1)")
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr} must be > 0")
-        for name in ("batch_size", "target_period", "chunk", "num_envs", "updates_per_iteration", "buffer_size"):
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate={self.learning_rate} must be > 0")
+        for name in ("batch_size", "target_period", "steps_per_chunk", "num_envs", "updates_per_iteration", "buffer_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("offline_updates", "online_iterations"):
             value = getattr(self, name)
-            if value < 0 or value % self.chunk:
-                raise ValueError(f"{name}={value} must be >= 0 and a multiple of chunk={self.chunk}")
+            if value < 0 or value % self.steps_per_chunk:
+                raise ValueError(f"{name}={value} must be >= 0 and a multiple of steps_per_chunk={self.steps_per_chunk}")
         if not 0 < self.demo_fraction <= 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
             raise ValueError(
                 f"need 0 < demo_fraction <= 1 (got {self.demo_fraction}) and 0 <= eps_end <= eps_start <= 1 "
@@ -244,7 +244,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
     table = jnp.asarray(ctl.joint_delta_table(env.n_joints, env.controller.joint_step))
     demo = transitions(env, encoder, consts, train, None if heads is None else heads(train))
     val_data = transitions(env, encoder, consts, val, None if heads is None else heads(val))
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
     online = config.online_iterations > 0
     item = {k: v[0] for k, v in demo.items() if k != "dq"}
     buffer = fbx.make_item_buffer(config.buffer_size, max(config.online_rows, 1), max(config.online_rows, 1),
@@ -339,7 +339,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
             state = state._replace(key=key)
             return update(state, demo_batch(k_batch, demo, config.batch_size), jnp.ones(config.batch_size))
 
-        state, aux = jax.lax.scan(body, state, None, length=config.chunk)
+        state, aux = jax.lax.scan(body, state, None, length=config.steps_per_chunk)
         return state, chunk_metrics(state, aux, demo, val)
 
     def epsilon(iterations):
@@ -397,7 +397,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         return state, (jax.tree_util.tree_map(jnp.mean, aux), stats)
 
     def online_chunk(state: DQNState, demo, val):
-        state, (aux, stats) = jax.lax.scan(lambda s, _: online_iteration(s, demo), state, None, length=config.chunk)
+        state, (aux, stats) = jax.lax.scan(lambda s, _: online_iteration(s, demo), state, None, length=config.steps_per_chunk)
         episodes = stats["episodes"].sum()
         metrics = chunk_metrics(state, aux, demo, val)
         metrics.update(
@@ -410,8 +410,8 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         )
         return state, metrics
 
-    return Trainer(init, offline_chunk, online_chunk, config.offline_updates // config.chunk,
-                   config.online_iterations // config.chunk, demo, val_data, net, encoder, consts)
+    return Trainer(init, offline_chunk, online_chunk, config.offline_updates // config.steps_per_chunk,
+                   config.online_iterations // config.steps_per_chunk, demo, val_data, net, encoder, consts)
 
 
 def run_keys(config: DQNConfig, seeds) -> tuple[jax.Array, jax.Array]:

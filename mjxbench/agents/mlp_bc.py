@@ -46,26 +46,26 @@ from mjxbench.policies.artifact import Family, register_family
 
 @dataclasses.dataclass(frozen=True)
 class FitConfig:
-    lr: float = 1e-3
+    learning_rate: float = 1e-3
     batch_size: int = 256
     steps: int = 3000  # gradient steps
-    eval_every: int = 100  # steps per chunk; train/validation losses are recorded after each
+    steps_per_chunk: int = 100  # steps per chunk; train/validation losses are recorded after each
     weight_decay: float = 0.0  # AdamW decoupled decay; 0 is plain Adam (the paper's MLP overfits)
 
     def __post_init__(self):
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr} must be > 0")
-        for name in ("batch_size", "steps", "eval_every"):
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate={self.learning_rate} must be > 0")
+        for name in ("batch_size", "steps", "steps_per_chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.steps % self.eval_every:
-            raise ValueError(f"steps={self.steps} must be a multiple of eval_every={self.eval_every}")
+        if self.steps % self.steps_per_chunk:
+            raise ValueError(f"steps={self.steps} must be a multiple of steps_per_chunk={self.steps_per_chunk}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay={self.weight_decay} must be >= 0")
 
     @property
     def chunks(self) -> int:
-        return self.steps // self.eval_every
+        return self.steps // self.steps_per_chunk
 
 
 class FitState(NamedTuple):
@@ -86,11 +86,11 @@ class Fitter(NamedTuple):
 def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
     """Minibatch Adam(W) on `loss(params, batch) -> (scalar, aux dict)`; batches are dicts of arrays.
 
-    Each chunk takes `eval_every` steps on minibatches drawn with replacement from `train`, then
+    Each chunk takes `steps_per_chunk` steps on minibatches drawn with replacement from `train`, then
     evaluates `loss` on all of `train` and `val`: metrics {"train_loss", "val_loss",
     "train_<aux>", "val_<aux>"}.
     """
-    tx = optax.adamw(config.lr, weight_decay=config.weight_decay) if config.weight_decay else optax.adam(config.lr)
+    tx = optax.adamw(config.learning_rate, weight_decay=config.weight_decay) if config.weight_decay else optax.adam(config.learning_rate)
 
     def init(key):
         k_init, k_run = jax.random.split(key)
@@ -107,7 +107,7 @@ def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
         return FitState(optax.apply_updates(state.params, updates), opt_state, key, state.step + 1)
 
     def chunk(state: FitState, train, val):
-        state = jax.lax.fori_loop(0, config.eval_every, lambda _, s: sgd_step(s, train), state)
+        state = jax.lax.fori_loop(0, config.steps_per_chunk, lambda _, s: sgd_step(s, train), state)
         metrics = {}
         for name, data in (("train", train), ("val", val)):
             value, aux = loss(state.params, data)

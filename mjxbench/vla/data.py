@@ -62,7 +62,6 @@ class DataConfig:
     # component, an unused rotation axis) would otherwise blow small deviations up at test time.
     min_half_range: float = 0.05
     val_fraction: float = 0.1  # episodes held out for the validation loss (0: none)
-    split_seed: int = 0
     feature_batch: int = 64  # images per backbone call while caching
 
     def __post_init__(self):
@@ -133,7 +132,7 @@ def require_images(ds: Dataset) -> None:
         raise ValueError(
             f"demonstrations in {ds.path} have no camera images ({', '.join(missing)} absent; fields: "
             f"{list(ds.fields)}). The VLA heads see images: recollect with images, e.g. "
-            f"python experiments/collect_demos.py --scene {ds.scene} --n {len(ds)} --out {ds.path}_img "
+            f"python experiments/collect_demos.py --scene {ds.scene} --n-demos {len(ds)} --out {ds.path}_img "
             "--collect.image-size 64"
         )
 

@@ -1,0 +1,51 @@
+"""Args and main of experiments/collect_demos.py, importable (experiments/benchmark.py runs them in-process).
+
+Usage and what the command writes: experiments/collect_demos.py.
+"""
+
+import dataclasses
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+from mjxbench.demos.collect import CollectConfig, Collector, scene_config
+from mjxbench.demos.dataset import Dataset, EpisodeWriter
+from mjxbench.demos.expert import ExpertConfig, make_expert
+from mjxbench.envs import make
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    scene: str = "desk"
+    n_demos: int = 20
+    out: Path = Path("data/desk20")
+    action_space: str = "ee_delta"
+    perturbation: str = "paper"
+    collect: CollectConfig = CollectConfig()
+    expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
+
+
+def collect_to_store(args: Args) -> Path:
+    env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)
+    collector = Collector(env, make_expert(env, args.expert), None, args.collect)
+    config = {**scene_config(env, args.collect), "expert": dataclasses.asdict(args.expert)}
+    with EpisodeWriter(args.out, args.scene, config) as writer:
+        done = len(writer.completed)
+        # Rollout indices are the episodes' seeds: continue after the last stored one.
+        start = Dataset(args.out)[-1].seed + 1 if done else 0
+        if done >= args.n_demos:
+            print(f"{args.out} already holds {done} episodes")
+            return args.out
+        t0, frames = time.perf_counter(), 0
+        with tqdm(total=args.n_demos, initial=done, desc=f"{args.scene} demos", unit="ep") as bar:
+            for episode in collector.episodes(args.n_demos - done, start=start):
+                writer.write(episode)
+                frames += episode.length
+                bar.update(1)
+                bar.set_postfix(frames=frames)
+        seconds = time.perf_counter() - t0
+    print(f"wrote {args.n_demos - done} episodes ({frames} frames) to {args.out} in {seconds:.0f}s "
+          f"({(args.n_demos - done) / seconds:.2f} episodes/s, {frames / seconds:.0f} frames/s incl. compile)")
+    return args.out

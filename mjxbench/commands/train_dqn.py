@@ -1,0 +1,182 @@
+"""Args and main of experiments/train_dqn.py, importable (experiments/benchmark.py runs them in-process).
+
+Usage and what the command writes: experiments/train_dqn.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Literal
+
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjxbench.agents import checkpoint as ckpt
+from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, q_policy, run_keys, select_alpha
+from mjxbench.agents.hrl import HRLConfig, make_hrl
+from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
+from mjxbench.agents.mlp_bc import overfit_signal
+from mjxbench.agents.networks import demo_steps, load_demos
+from mjxbench.envs import make
+from mjxbench.envs.placements import stream
+from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.eval.report import format_rate
+from mjxbench.policies import artifact
+from mjxbench.policies.export import recipe
+from mjxbench.logs import cli_log
+from mjxbench.provenance import provenance, write_result_json
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    scene: str = "desk"
+    agent: Literal["dqn", "hrl"] = "dqn"
+    demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
+    n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
+    demo_seed: int = 0
+    seeds: int = 1  # training seeds (each alpha of --dqn.alphas is run with every seed)
+    out: pathlib.Path = pathlib.Path("runs/dqn")
+    resume: bool = False
+    perturbation: str = "paper"
+    episode_steps: int = 150  # online and evaluation episode length (the expert aligns in ~80)
+    eval_rollouts: int = 16  # per seed, perturbed placements (the paper's protocol: 50)
+    fixed_rollouts: int = 1  # at the fixed placement; a greedy policy there is deterministic
+    eval_seed: int = 0  # seed of the test placement stream (disjoint from the demonstrations' by construction)
+    checkpoint_every: int = 5  # chunks
+    tensorboard: bool = True  # write <out>/tensorboard event files (losses, online success, throughput, evaluation)
+    dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, steps_per_chunk=100)
+    hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
+
+
+def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
+    """What a checkpoint must match to be resumed by this run."""
+    config = dataclasses.asdict(args)
+    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard"):
+        config.pop(key)  # evaluation and bookkeeping settings do not change the training state
+    return {
+        "trainer": "train_dqn",
+        "scene": args.scene,
+        "config": config,
+        "demos": demo_info,
+        "network": {"hidden": list(args.dqn.hidden), "dueling": args.dqn.dueling, "num_actions": trainer.net.num_actions,
+                    "heads": trainer.encoder.heads, "input_size": trainer.encoder.size},
+        "artifact": recipe(args.agent, artifact_cfg, args.scene, {"metric": "val_accuracy", "groups": len(args.dqn.alphas)}),
+    }
+
+
+def main(args: Args) -> dict:
+    t_start = time.perf_counter()
+    env = make(args.scene, action_space="joint_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
+    n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
+    episodes, demo_info = load_demos(env, args.demos, n_demos, args.demo_seed)
+    if demo_info["action_space"] != "joint_delta":
+        print(f"warning: {args.demos} was collected in {demo_info['action_space']!r}; its joint_delta labels are "
+              "quantised from the recorded motion, not the actions that produced it", file=sys.stderr)
+    steps = demo_steps(episodes)
+    train, val = steps.split(args.dqn.val_fraction, args.demo_seed)
+    print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.action)} training / "
+          f"{len(val.action)} validation steps")
+    hrl_curves = None
+    if args.agent == "hrl":
+        agent = make_hrl(env, args.hrl, args.dqn, train, val, seed=args.demo_seed)
+        trainer, hrl_curves = agent.trainer, agent.subgoal_history
+        artifact_cfg = hrl_artifact_config(agent, args.dqn, args.hrl)
+        print(f"subgoal network: phase accuracy {hrl_curves['val_phase_accuracy'][-1]:.3f}, subgoal position error "
+              f"{hrl_curves['val_subgoal_pos_error'][-1]:.4f} m (validation)")
+    else:
+        trainer = make_trainer(env, args.dqn, train, val)
+        artifact_cfg = artifact_config(trainer, args.dqn)
+
+    seeds = list(range(args.seeds))
+    keys, alphas = run_keys(args.dqn, seeds)
+    state = jax.jit(jax.vmap(trainer.init))(keys, alphas)
+    def chunk(fn):
+        jitted = jax.jit(jax.vmap(fn, in_axes=(0, None, None)))
+        return lambda s: jitted(s, trainer.demo, trainer.val)
+
+    stages = [("offline", chunk(trainer.offline), trainer.offline_chunks), ("online", chunk(trainer.online), trainer.online_chunks)]
+
+    def postfix(stage, row):
+        shown = {"td": np.mean(row["td"]), "val_acc": np.mean(row["val_accuracy"])}
+        if stage == "online":
+            shown["pickup"] = np.nanmean(row["online_pickup"]) if row["episodes"] and np.any(row["episodes"]) else float("nan")
+        return {k: f"{v:.3g}" for k, v in shown.items()}
+
+    meta = run_meta(args, demo_info, trainer, artifact_cfg)
+    c = args.dqn
+    log = cli_log(args, {"offline": {"updates": c.steps_per_chunk},
+                         "online": {"env_steps": c.steps_per_chunk * c.num_envs, "updates": c.steps_per_chunk * c.updates_per_iteration}})
+    if hrl_curves is not None:
+        log.curves("subgoal", hrl_curves)
+    t_train = time.perf_counter()
+    # The deployed QParams' fields beside the weights, so any checkpoint exports to an artifact.
+    constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
+    state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
+                                        resume=args.resume, every=args.checkpoint_every, postfix=postfix,
+                                        desc=f"{args.agent} {args.scene}", constants=constants, on_row=log.row)
+    train_seconds = time.perf_counter() - t_train
+
+    choice = select_alpha(args.dqn, history[-1]["val_accuracy"], len(seeds))
+    runs = choice["runs"]
+    pick = lambda key: np.asarray([row[key] for row in history], float)[:, runs].mean(1)  # noqa: E731
+    # Overfitting to the demonstrations is read off the offline phase, which fits only them; the
+    # online phase changes the training data itself.
+    offline = np.array([row["stage"] == "offline" for row in history])
+    phase = offline if offline.sum() >= 2 else slice(None)
+    overfit = overfit_signal(pick("train_td")[phase], pick("val_td")[phase])
+    ckpt.plot_history(history, args.out / "curves.png",
+                      {"TD loss": ["train_td", "val_td"], "margin loss": ["train_margin", "val_margin"],
+                       "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
+                      title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
+
+    policy = q_policy(env, trainer.net, trainer.encoder)
+    per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
+    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
+    result = ckpt.evaluate_pooled(evaluator, per_run)
+    random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
+    fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
+    fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
+    log.rates(len(history), result)
+    log.rates(len(history), fixed, "eval_fixed")
+    log.close()
+
+    policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family=args.agent, params=per_run[0], config=artifact_cfg,
+                                env=env, seed=int(runs[0] % len(seeds)),
+                                extra={"trainer": "train_dqn", "run": runs[0], "alpha": choice["alpha"],
+                                       "test": {"stream": stream("test", args.eval_seed), "n_rollouts": args.eval_rollouts,
+                                                **result["per_seed"][0]}})
+    result.update(
+        policy=args.agent.upper(),
+        artifact=str(policy_path),
+        n_demos=demo_info["count"],
+        pickup_fixed=fixed["pickup"],
+        fixed=fixed,
+        joint_angle_error=float(pick("val_joint_angle_error")[-1]),
+        overfit=overfit["overfit"],
+        overfit_detail=overfit,
+        alpha=choice,
+        random_policy={s: random_result[s] for s in ("pickup", "place", "align")},
+        demos=demo_info,
+        history=history,
+        train_seconds=train_seconds,
+        wall_seconds=time.perf_counter() - t_start,
+        **({"subgoal_history": hrl_curves} if hrl_curves is not None else {}),
+        **provenance(args),
+    )
+    path = write_result_json(args.out / "result.json", result)
+    print(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):")
+    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}  "
+          f"(random policy: pickup {format_rate(random_result['pickup'])})")
+    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
+    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
+          f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
+          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
+    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
+    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
+    return result
