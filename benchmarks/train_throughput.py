@@ -22,7 +22,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 
 from mjxbench.agents.dqn import DQNConfig, make_trainer, run_keys
-from mjxbench.agents.networks import DemoSteps
+from mjxbench.learn.demos import DemoSteps
 from mjxbench.envs import make
 from mjxbench.provenance import provenance, write_result_json
 

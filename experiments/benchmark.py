@@ -34,7 +34,7 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.learn.loop import run_cli
 from mjxbench.commands import collect_demos, evaluate, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig

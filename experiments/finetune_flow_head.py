@@ -19,7 +19,7 @@ policy checkpoint <out>/policy (experiments/evaluate.py --policy flow).
 
 import tyro
 
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.learn.loop import run_cli
 from mjxbench.commands.finetune_flow_head import Args, main
 
 if __name__ == "__main__":

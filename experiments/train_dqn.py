@@ -17,7 +17,7 @@ files in <out>/tensorboard (--no-tensorboard: none).
 
 import tyro
 
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.learn.loop import run_cli
 from mjxbench.commands.train_dqn import Args, main
 
 if __name__ == "__main__":

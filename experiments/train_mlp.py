@@ -18,7 +18,7 @@ checkpoints in <out>/checkpoints (also on Ctrl-C or SIGTERM) and TensorBoard eve
 
 import tyro
 
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.learn.loop import run_cli
 from mjxbench.commands.train_mlp import Args, main
 
 if __name__ == "__main__":

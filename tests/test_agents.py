@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn import loop
+from mjxbench.learn import state as ckpt
 from mjxbench.agents import dqn, hrl, mlp_bc
-from mjxbench.agents.networks import DemoSteps, demo_steps
+from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.demos.collect import ee_delta_labels
 from mjxbench.demos.dataset import Episode
 from mjxbench.demos.expert import make_expert
@@ -158,13 +159,13 @@ def test_online_phase_and_resume_equivalence(desk, trained, tmp_path):
     online = trained["online"]
     stages = [("online", online, 2)]
     meta = {"scene": "desk", "config": dataclasses.asdict(ONLINE)}
-    straight, history = ckpt.run_resumable(stages, trained["state"], directory=tmp_path / "a", meta=meta, every=1)
+    straight, history = loop.run_resumable(stages, trained["state"], directory=tmp_path / "a", meta=meta, every=1)
     assert int(straight.iterations[0]) == trained["state"].iterations[0] + 4
     assert int(straight.buffer.current_index[0]) == 4 * ONLINE.num_envs  # every env step stored
 
     # An interrupted run: one chunk, then a fresh process restores and finishes.
-    ckpt.run_resumable([("online", online, 1)], trained["state"], directory=tmp_path / "b", meta=meta, every=1)
-    resumed, resumed_history = ckpt.run_resumable(stages, trained["state"], directory=tmp_path / "b", meta=meta,
+    loop.run_resumable([("online", online, 1)], trained["state"], directory=tmp_path / "b", meta=meta, every=1)
+    resumed, resumed_history = loop.run_resumable(stages, trained["state"], directory=tmp_path / "b", meta=meta,
                                                   every=1, resume=True)
     same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), straight, resumed)
     assert all(jax.tree_util.tree_leaves(same)), "resumed run diverged from the uninterrupted one"
@@ -194,11 +195,11 @@ def test_checkpoint_refuses_other_scene_and_shape(desk, trained, tmp_path):
 def test_run_resumable_refuses_to_overwrite(tmp_path):
     state = {"x": jnp.zeros(2)}
     step = lambda s: ({"x": s["x"] + 1}, {"v": s["x"].sum()})  # noqa: E731
-    ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"}, every=1)
+    loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"}, every=1)
     with pytest.raises(ckpt.CheckpointError, match="--resume"):
-        ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"})
+        loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"})
     with pytest.raises(ckpt.CheckpointError, match="different run"):
-        ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "ground"}, resume=True)
+        loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "ground"}, resume=True)
 
 
 def test_hrl_heads_train_separately_and_high_level_learns_phase(desk):

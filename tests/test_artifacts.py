@@ -14,9 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn import loop
+from mjxbench.learn import state as ckpt
 from mjxbench.agents import dqn, hrl, mlp_bc
-from mjxbench.agents.networks import DemoSteps
+from mjxbench.learn.demos import DemoSteps
 from mjxbench.envs import make
 from mjxbench.envs.placements import MAX_SEED, PURPOSES, placement_keys, training_keys
 from mjxbench.eval.evaluator import EvalConfig
@@ -60,7 +61,7 @@ def _trained_dqn(env, train, val, tmp_path, seeds=(0,)):
     cfg = dqn.artifact_config(trainer, CONFIG)
     meta = {"scene": "desk", "artifact": recipe("dqn", cfg, "desk", {"metric": "val_accuracy", "groups": len(CONFIG.alphas)})}
     constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
-    state, history = ckpt.run_resumable([("offline", lambda s: offline(s, trainer.demo, trainer.val), trainer.offline_chunks)],
+    state, history = loop.run_resumable([("offline", lambda s: offline(s, trainer.demo, trainer.val), trainer.offline_chunks)],
                                         state, directory=tmp_path / "checkpoints", meta=meta, constants=constants)
     return trainer, state, history, cfg
 
@@ -76,7 +77,7 @@ def test_dqn_artifact_round_trip_and_export(joint_env, steps, tmp_path):
     assert spec.obs_spec["force"] == {"shape": [6], "dtype": "float32"} and spec.command == "python x"
     assert spec.provenance["seed"] == 0 and spec.provenance["git_rev"] and "jax" in spec.provenance["versions"]
     norm = spec.normalizers[".consts"]
-    np.testing.assert_allclose(norm["mean"], np.asarray(trainer.consts.mean), atol=1e-6)
+    np.testing.assert_allclose(norm["center"], np.asarray(trainer.consts.center), atol=1e-6)
     # Inference parameters only: no optimizer state, target network or replay buffer.
     assert {leaf[0].split("[")[0].split(".")[1] for leaf in spec.params["leaves"]} == {"net", "consts", "epsilon"}
 
@@ -223,14 +224,14 @@ def test_interrupt_right_after_a_periodic_checkpoint_resumes(tmp_path, capsys, h
                  "sigterm": lambda: os.kill(os.getpid(), signal.SIGTERM)}[how]
     state, meta = {"x": jnp.zeros(2)}, {"scene": "desk"}
     previous = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(ckpt.Interrupted):
-        ckpt.run_resumable([("s", _counter(3, interrupt), 6)], state, directory=tmp_path, meta=meta, every=2)
+    with pytest.raises(loop.Interrupted):
+        loop.run_resumable([("s", _counter(3, interrupt), 6)], state, directory=tmp_path, meta=meta, every=2)
     assert signal.getsignal(signal.SIGTERM) is previous  # handlers restored
     err = capsys.readouterr().err
     assert "stopped after" in err and "checkpoint saved" in err and "--resume" in err
     # The signal lands between chunks 2 and 3 (raise: inside chunk 3): step 2 is the latest either way.
     assert ckpt.latest_step(tmp_path) == 2
-    final, history = ckpt.run_resumable([("s", _counter(), 6)], state, directory=tmp_path, meta=meta, every=2, resume=True)
+    final, history = loop.run_resumable([("s", _counter(), 6)], state, directory=tmp_path, meta=meta, every=2, resume=True)
     np.testing.assert_array_equal(final["x"], [6, 6])
     assert [row["x"] for row in history] == [0, 2, 4, 6, 8, 10]
 
@@ -242,9 +243,9 @@ def test_signal_during_a_save_waits_for_it(tmp_path, monkeypatch):
         os.kill(os.getpid(), signal.SIGTERM)  # arrives mid-save: held until the save is complete
         return real_save(*args, **kwargs)
 
-    monkeypatch.setattr(ckpt, "save", save_then_signal)
-    with pytest.raises(ckpt.Interrupted, match="SIGTERM"):
-        ckpt.run_resumable([("s", _counter(), 6)], state, directory=tmp_path, meta=meta, every=2)
+    monkeypatch.setattr(loop, "save", save_then_signal)  # the save run_resumable calls
+    with pytest.raises(loop.Interrupted, match="SIGTERM"):
+        loop.run_resumable([("s", _counter(), 6)], state, directory=tmp_path, meta=meta, every=2)
     assert ckpt.latest_step(tmp_path) == 2
     restored, _, _ = ckpt.restore(tmp_path, like=state)
     np.testing.assert_array_equal(restored["x"], [2, 2])

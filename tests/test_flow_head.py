@@ -8,9 +8,9 @@ import numpy as np
 import optax
 import pytest
 
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.vla.flow_head import (
     FlowHeadConfig,
-    Normalizer,
     check_cond,
     flow_matching_loss,
     init_flow_head,
@@ -184,7 +184,7 @@ def test_normalizer_quantile_and_mean_std():
     np.testing.assert_allclose(z[:, :2].mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(z[:, :2].std(0), 1.0, atol=1e-4)
     np.testing.assert_allclose(m.unnormalize(z), x, atol=1e-4)
-    with pytest.raises(ValueError, match="mode='minmax'"):
+    with pytest.raises(ValueError, match="stat='minmax'"):
         Normalizer.fit(x, "minmax")
     raw = {"cond": {"state": jnp.asarray(x[:5]), "prev_action": jnp.asarray(x[:5])}, "actions": jnp.asarray(x[:5])}
     out = normalize_batch(raw, m, q)
@@ -297,8 +297,8 @@ def test_pi05_phase_head_learns_a_separable_phase_and_acts_on_it():
 
 def test_chunked_policy_replans_exactly_every_k_steps_under_scan():
     v = make_variant("pi0", **TINY)
-    norm_s = Normalizer.from_mean_std(jnp.array([1.0, 2.0, 3.0]), jnp.array([2.0, 2.0, 2.0]))
-    norm_a = Normalizer.from_quantiles(jnp.array([-2.0, 0.0]), jnp.array([2.0, 1.0]))
+    norm_s = Normalizer(center=jnp.array([1.0, 2.0, 3.0]), scale=jnp.array([2.0, 2.0, 2.0]))
+    norm_a = Normalizer(center=jnp.array([0.0, 0.5]), scale=jnp.array([2.0, 0.5]))  # quantiles [-2, 0] .. [2, 1]
     pp = make_policy_params(v, v.init(jax.random.key(0)), norm_s, norm_a)
     k, steps = 3, 10
     policy_fn, init_carry = make_chunked_policy(v, replan_every=k)

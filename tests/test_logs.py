@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn import loop
 from mjxbench.logs import TrainLog
 
 
@@ -36,7 +36,7 @@ STATE = {"loss": jnp.array([1.0, 3.0]), "n": jnp.zeros((), jnp.int32)}
 def test_rows_config_and_rates_are_read_back(tmp_path):
     config = {"scene": "desk", "lr": 1e-3}
     with TrainLog(tmp_path / "tb", config=config, per_chunk={"fit": {"updates": 100}}) as log:
-        _, history = ckpt.run_resumable([("fit", _chunk, 3)], STATE, directory=tmp_path / "ck", meta={}, every=1,
+        _, history = loop.run_resumable([("fit", _chunk, 3)], STATE, directory=tmp_path / "ck", meta={}, every=1,
                                         on_row=log.row)
         log.rates(3, {"pickup": {"rate": 0.5}, "place": {"rate": 0.25}, "align": {"rate": 0.0}})
     acc = _read(tmp_path / "tb")
@@ -65,11 +65,11 @@ def test_resumed_run_continues_the_same_curve(tmp_path):
 
     log = TrainLog(tmp_path / "tb")
     with pytest.raises(KeyboardInterrupt):
-        ckpt.run_resumable([("fit", _chunk, 4)], STATE, directory=tmp_path / "ck", meta={}, every=10,
+        loop.run_resumable([("fit", _chunk, 4)], STATE, directory=tmp_path / "ck", meta={}, every=10,
                            on_row=interrupt_after_two)
     log.close()
     with TrainLog(tmp_path / "tb") as log:
-        ckpt.run_resumable([("fit", _chunk, 4)], STATE, directory=tmp_path / "ck", meta={}, resume=True,
+        loop.run_resumable([("fit", _chunk, 4)], STATE, directory=tmp_path / "ck", meta={}, resume=True,
                            on_row=log.row)
     steps, values = _curve(_read(tmp_path / "tb"), "train_loss/run0")
     assert steps == [1, 2, 3, 4] and np.allclose(values, [0.5, 0.25, 0.125, 0.0625])
@@ -77,7 +77,7 @@ def test_resumed_run_continues_the_same_curve(tmp_path):
 
 def test_disabled_log_writes_nothing(tmp_path):
     log = TrainLog(tmp_path / "tb", config={"a": 1}, enabled=False)
-    ckpt.run_resumable([("fit", _chunk, 2)], STATE, directory=tmp_path / "ck", meta={}, on_row=log.row)
+    loop.run_resumable([("fit", _chunk, 2)], STATE, directory=tmp_path / "ck", meta={}, on_row=log.row)
     log.rates(2, {"pickup": {"rate": 1.0}, "place": {"rate": 1.0}, "align": {"rate": 1.0}})
     log.close()
     assert not (tmp_path / "tb").exists()

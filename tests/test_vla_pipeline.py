@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from mjxbench.agents.checkpoint import CheckpointError
+from mjxbench.learn.state import CheckpointError
 from mjxbench.commands import finetune_flow_head
 from mjxbench.demos.collect import CollectConfig, Collector
 from mjxbench.demos.dataset import Dataset, Episode, EpisodeWriter

@@ -41,7 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjxbench.agents.networks import DemoSteps, Normalizer, QNetwork, obs_features
+from mjxbench.agents.networks import QNetwork
+from mjxbench.learn.demos import DemoSteps
+from mjxbench.learn.features import obs_features
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.placements import training_keys
 from mjxbench.envs.rotations import quat_to_mat
@@ -148,7 +151,7 @@ class Encoder(NamedTuple):
 
 def flat_encoder(n_features: int) -> Encoder:
     """The plain DQN's: one head, standardised observation features (consts: a Normalizer)."""
-    return Encoder(1, n_features, lambda norm, feat: (jnp.zeros((), jnp.int32), norm(feat)[None]))
+    return Encoder(1, n_features, lambda norm, feat: (jnp.zeros((), jnp.int32), norm.normalize(feat)[None]))
 
 
 class QParams(NamedTuple):
@@ -238,7 +241,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
     if encoder is None:
         consts = Normalizer.fit(train.obs)
         encoder = flat_encoder(train.obs.shape[1])
-    obs_std = getattr(consts, "obs_norm", consts).std  # encoder constants carry the observation normaliser
+    obs_std = getattr(consts, "obs_norm", consts).scale  # encoder constants carry the observation normaliser
     net = QNetwork(env.num_actions, config.hidden, config.dueling)
     H, A = encoder.heads, env.num_actions
     table = jnp.asarray(ctl.joint_delta_table(env.n_joints, env.controller.joint_step))
@@ -455,7 +458,7 @@ def select_alpha(config: DQNConfig, final_val_accuracy, n_seeds: int) -> dict:
 # -- the artifact family ---------------------------------------------------------------------------
 def artifact_config(trainer: Trainer, config: DQNConfig) -> dict:
     """What the dqn / hrl families need to rebuild `trainer`'s Q-network (hrl adds its subgoal net)."""
-    features = getattr(trainer.consts, "obs_norm", trainer.consts).mean.shape[0]
+    features = getattr(trainer.consts, "obs_norm", trainer.consts).center.shape[0]
     return {"hidden": list(config.hidden), "dueling": bool(config.dueling), "num_actions": int(trainer.net.num_actions),
             "features": int(features)}
 

@@ -26,8 +26,10 @@ import optax
 from mjxbench.agents.dqn import DQNConfig, Encoder, Trainer, make_trainer, normalizer_like, q_network, q_params_like, q_policy
 from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
 from mjxbench.agents.mlp_bc import FitConfig, fit_seeds, make_fit
-from mjxbench.agents.networks import MLP, DemoSteps, Normalizer
+from mjxbench.agents.networks import MLP
 from mjxbench.envs.controllers import JOINT_DELTA
+from mjxbench.learn.demos import DemoSteps
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.policies.artifact import Family, register_family
 
@@ -74,19 +76,19 @@ def make_subgoal_fit(train: DemoSteps, val: DemoSteps, config: HRLConfig):
     model = subgoal_model(config)
 
     def data(steps):
-        return {"x": jnp.asarray(obs_norm(steps.obs)), "phase": jnp.asarray(steps.phase),
-                "goal": jnp.asarray(goal_norm(goal_labels(steps)))}
+        return {"x": jnp.asarray(obs_norm.normalize(steps.obs)), "phase": jnp.asarray(steps.phase),
+                "goal": jnp.asarray(goal_norm.normalize(goal_labels(steps)))}
 
     def loss(params, batch):
         out = model.apply(params, batch["x"])
         ce = optax.softmax_cross_entropy_with_integer_labels(out[:, :2], batch["phase"]).mean()
         mse = jnp.mean((out[:, 2:] - batch["goal"]) ** 2)
-        pos_err = jnp.abs(goal_norm.inverse(out[:, 2:]) - goal_norm.inverse(batch["goal"]))[:, jnp.array([0, 1, 2, 7, 8, 9])]
+        pos_err = jnp.abs(goal_norm.unnormalize(out[:, 2:]) - goal_norm.unnormalize(batch["goal"]))[:, jnp.array([0, 1, 2, 7, 8, 9])]
         aux = {"phase_accuracy": jnp.mean(jnp.argmax(out[:, :2], -1) == batch["phase"]),
                "subgoal_pos_error": pos_err.mean()}
         return ce + config.subgoal_weight * mse, aux
 
-    fitter = make_fit(model, loss, obs_norm(train.obs[0]), config.subgoal_fit)
+    fitter = make_fit(model, loss, obs_norm.normalize(train.obs[0]), config.subgoal_fit)
     return fitter, data(train), data(val), obs_norm, goal_norm
 
 
@@ -96,9 +98,9 @@ def hrl_encoder(env, config: HRLConfig) -> Encoder:
     size = 6 + 2 * n + 1 + 7 + 6
 
     def encode(c: HRLConsts, feat):
-        x = c.obs_norm(feat)
+        x = c.obs_norm.normalize(feat)
         out = model.apply(c.subgoal, x)
-        goals = c.goal_norm.inverse(out[2:]).reshape(2, 7)
+        goals = c.goal_norm.unnormalize(out[2:]).reshape(2, 7)
         goal_quat = goals[:, 3:] / jnp.linalg.norm(goals[:, 3:], axis=1, keepdims=True)
         cup_pos, cup_quat = env.site_pose_at(feat[6 : 6 + n])
         obj_pos, obj_quat = feat[-7:-4], feat[-4:]

@@ -36,7 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjxbench.agents.networks import MLP, DemoSteps, Normalizer, obs_features
+from mjxbench.agents.networks import MLP
+from mjxbench.learn.demos import DemoSteps
+from mjxbench.learn.features import obs_features
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
@@ -189,22 +192,22 @@ def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> 
 
     def data(steps: DemoSteps) -> dict:
         return {
-            "x": jnp.asarray(obs_norm(steps.obs)),
+            "x": jnp.asarray(obs_norm.normalize(steps.obs)),
             "dq": jnp.asarray(steps.dq),
             "suction": jnp.asarray(steps.suction),
         }
 
     def loss(params, batch):
         out = model.apply(params, batch["x"])
-        mse = jnp.mean((out[:, :n] - dq_norm(batch["dq"])) ** 2)
+        mse = jnp.mean((out[:, :n] - dq_norm.normalize(batch["dq"])) ** 2)
         bce = optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"]).mean()
         aux = {
-            "joint_angle_error": jnp.mean(jnp.abs(dq_norm.inverse(out[:, :n]) - batch["dq"])),
+            "joint_angle_error": jnp.mean(jnp.abs(dq_norm.unnormalize(out[:, :n]) - batch["dq"])),
             "suction_accuracy": jnp.mean((out[:, n] > 0) == (batch["suction"] > 0.5)),
         }
         return mse + config.suction_weight * bce, aux
 
-    fitter = make_fit(model, loss, obs_norm(train.obs[0]), config.fit)
+    fitter = make_fit(model, loss, obs_norm.normalize(train.obs[0]), config.fit)
     return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
 
 
@@ -241,8 +244,8 @@ def bc_policy(env, model: MLP, deadband: float = 0.5) -> Policy:
     n = env.n_joints
 
     def predict(params: BCParams, obs):
-        out = model.apply(params.net, params.obs_norm(obs_features(obs)))
-        return params.dq_norm.inverse(out[:n]), out[n] > 0
+        out = model.apply(params.net, params.obs_norm.normalize(obs_features(obs)))
+        return params.dq_norm.unnormalize(out[:n]), out[n] > 0
 
     if env.action_space == ctl.EE_DELTA:
         def act(params: BCParams, obs, key):
@@ -282,7 +285,7 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
 # -- the artifact family ---------------------------------------------------------------------------
 def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.5) -> dict:
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`."""
-    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints),
+    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
             "action_space": action_space, "deadband": float(deadband)}
 
 

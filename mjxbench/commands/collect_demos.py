@@ -15,7 +15,6 @@ from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.expert import ExpertConfig, make_expert
 from mjxbench.envs import make
 
-
 @dataclasses.dataclass(frozen=True)
 class Args:
     scene: str = "desk"
@@ -25,7 +24,6 @@ class Args:
     perturbation: str = "paper"
     collect: CollectConfig = CollectConfig()
     expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
-
 
 def collect_to_store(args: Args) -> Path:
     env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)

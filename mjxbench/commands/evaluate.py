@@ -7,7 +7,6 @@ import dataclasses
 import time
 from pathlib import Path
 
-
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
@@ -15,7 +14,6 @@ from mjxbench.eval.loading import BUILTIN, artifact_path
 from mjxbench.eval.report import format_result_row
 from mjxbench.policies import artifact
 from mjxbench.provenance import provenance, write_result_json
-
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -30,7 +28,6 @@ class Args:
     out: Path | None = None
     video: Path | None = None
     video_rollouts: int = 2
-
 
 def main(args: Args) -> dict:
     with artifact_path(args.policy, args.checkpoint) as path:

@@ -16,13 +16,13 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents import checkpoint as ckpt
 from mjxbench.commands.collect_demos import Args as CollectArgs
 from mjxbench.commands.collect_demos import collect_to_store
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.learn.curves import plot_history
 from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
@@ -31,7 +31,6 @@ from mjxbench.vla.policy import (POLICY_DIR, VisionEnv, export_artifact, make_vl
                                  vla_params)
 from mjxbench.vla.train import TrainConfig, check_lora_rank, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
-
 
 LABELS = {"pi0": "pi0", "pi05": "pi0.5", "openvla": "OpenVLA"}
 HORIZON = 10  # the default run's chunk length (see Head)
@@ -212,7 +211,7 @@ def main(args: Args) -> dict:
         panels["flow / phase"] = ["train_flow_mse", "train_phase_ce", "val_phase_acc"]
     elif variant.name == "openvla":
         panels["token accuracy"] = ["train_token_acc", "val_token_acc"]
-    ckpt.plot_history(
+    plot_history(
         trained.history,
         args.out / "loss.png",
         panels,

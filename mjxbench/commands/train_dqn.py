@@ -11,27 +11,26 @@ import sys
 import time
 from typing import Literal
 
-
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxbench.agents import checkpoint as ckpt
 from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, q_policy, run_keys, select_alpha
 from mjxbench.agents.hrl import HRLConfig, make_hrl
 from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
-from mjxbench.agents.networks import demo_steps, load_demos
+from mjxbench.learn.curves import plot_history
+from mjxbench.learn.demos import demo_steps, load_demos
+from mjxbench.learn.loop import run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
-from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
 from mjxbench.eval.report import format_rate
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
-
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -117,7 +116,7 @@ def main(args: Args) -> dict:
     t_train = time.perf_counter()
     # The deployed QParams' fields beside the weights, so any checkpoint exports to an artifact.
     constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
-    state, history = ckpt.run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
+    state, history = run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
                                         resume=args.resume, every=args.checkpoint_every, postfix=postfix,
                                         desc=f"{args.agent} {args.scene}", constants=constants, on_row=log.row)
     train_seconds = time.perf_counter() - t_train
@@ -130,7 +129,7 @@ def main(args: Args) -> dict:
     offline = np.array([row["stage"] == "offline" for row in history])
     phase = offline if offline.sum() >= 2 else slice(None)
     overfit = overfit_signal(pick("train_td")[phase], pick("val_td")[phase])
-    ckpt.plot_history(history, args.out / "curves.png",
+    plot_history(history, args.out / "curves.png",
                       {"TD loss": ["train_td", "val_td"], "margin loss": ["train_margin", "val_margin"],
                        "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
                       title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
@@ -138,10 +137,10 @@ def main(args: Args) -> dict:
     policy = q_policy(env, trainer.net, trainer.encoder)
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
     evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
-    result = ckpt.evaluate_pooled(evaluator, per_run)
+    result = evaluate_pooled(evaluator, per_run)
     random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
     fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
-    fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
+    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
     log.rates(len(history), result)
     log.rates(len(history), fixed, "eval_fixed")
     log.close()

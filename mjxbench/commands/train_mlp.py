@@ -10,23 +10,22 @@ import pathlib
 import time
 from typing import Literal
 
-
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents import checkpoint as ckpt
 from mjxbench.agents.mlp_bc import BCConfig, artifact_config, bc_policy, make_bc, overfit_signal, seed_keys
-from mjxbench.agents.networks import demo_steps, load_demos
+from mjxbench.learn.curves import plot_history
+from mjxbench.learn.demos import demo_steps, load_demos
+from mjxbench.learn.loop import run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
-from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
 from mjxbench.eval.report import format_rate
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
-
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -83,13 +82,13 @@ def main(args: Args) -> dict:
     t_train = time.perf_counter()
     # The deployed BCParams' fields beside the weights, so any checkpoint exports to an artifact.
     constants = {"obs_norm": problem.obs_norm, "dq_norm": problem.dq_norm}
-    state, history = ckpt.run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
+    state, history = run_resumable([("fit", chunk, problem.fitter.chunks)], state, directory=args.out / "checkpoints",
                                         meta=meta, resume=args.resume, every=args.checkpoint_every, postfix=postfix,
                                         desc=f"mlp {args.scene}", constants=constants, on_row=log.row)
     train_seconds = time.perf_counter() - t_train
     curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
     overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
-    ckpt.plot_history(history, args.out / "curves.png",
+    plot_history(history, args.out / "curves.png",
                       {"loss": ["train_loss", "val_loss"], "joint-angle error (rad/step)": ["train_joint_angle_error", "val_joint_angle_error"],
                        "suction accuracy": ["train_suction_accuracy", "val_suction_accuracy"]},
                       title=f"MLP on {args.scene} ({args.seeds} seed(s))")
@@ -97,9 +96,9 @@ def main(args: Args) -> dict:
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
     env = make(args.scene, action_space=action_space, perturbation=args.perturbation, episode_steps=args.episode_steps)
     policy = bc_policy(env, problem.model, args.deadband)
-    result = ckpt.evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
+    result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
     fixed_env = make(args.scene, action_space=action_space, perturbation="none", episode_steps=args.episode_steps)
-    fixed = ckpt.evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
                                 config=artifact_cfg, env=env, seed=0,
                                 extra={"trainer": "train_mlp", "run": 0,

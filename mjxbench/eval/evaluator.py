@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -195,3 +196,20 @@ class Evaluator:
 def evaluate(env, policy: Policy, params=None, **config) -> dict[str, Any]:
     """One-call evaluation; `config` are EvalConfig fields (n_rollouts, seed, max_steps, ...)."""
     return Evaluator(env, policy, EvalConfig(**config)).evaluate(params)
+
+
+def evaluate_pooled(evaluator: Evaluator, params_per_seed: Sequence[Any]) -> dict[str, Any]:
+    """Evaluator results of each seed's params, pooled: stage blocks over all seeds' rollouts.
+
+    -> the first seed's result dict (scene, tolerances, perturbation, ...) with "pickup"/"place"/
+    "align" replaced by pooled rates and "per_seed" holding each seed's own rates.
+    """
+    results = [evaluator.evaluate(p) for p in params_per_seed]
+    pooled = dict(results[0])
+    rollouts = [r.pop("per_rollout") for r in results]
+    pooled.pop("per_rollout")
+    for stage in STAGES:
+        pooled[stage] = rate_with_ci(np.concatenate([np.asarray(r[stage], bool) for r in rollouts]))
+    pooled["per_seed"] = [{s: r[s]["rate"] for s in STAGES} for r in results]
+    pooled["n_seeds"] = len(results)
+    return pooled

@@ -39,11 +39,15 @@ from typing import Any
 import jax
 import numpy as np
 
-FORMAT = "mjxbench.policy/1"
+FORMAT = "mjxbench.policy/2"
+# Leaf-path renames that make an artifact of an earlier format read as the current one. Format 1
+# (the committed checkpoints/desk_{mlp,dqn,hrl}) stored the RL agents' normalisers as .mean/.std:
+# the same numbers mjxbench.learn.normalize.Normalizer calls .center/.scale.
+_LEAF_RENAMES = {"mjxbench.policy/1": ((".mean", ".center"), (".std", ".scale")), FORMAT: ()}
 META_FILE = "artifact.json"
 PARAMS_FILE = "params.npz"
 ARTIFACT_DIR = "artifact"  # where every trainer writes its policy inside its --out directory
-_NORMALIZER_FIELDS = ("mean", "std", "center", "scale")
+_NORMALIZER_FIELDS = ("center", "scale")
 
 
 class ArtifactError(ValueError):
@@ -85,6 +89,7 @@ def families() -> dict[str, Family]:
 @dataclasses.dataclass(frozen=True)
 class ArtifactSpec:
     path: pathlib.Path
+    format: str  # one of _LEAF_RENAMES
     family: str
     module: str  # the module that registers the family
     scene: str
@@ -207,9 +212,10 @@ def read_spec(path) -> ArtifactSpec:
         meta = json.loads(meta_file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ArtifactError(f"{meta_file} is unreadable or corrupt ({e}); re-export or retrain the policy") from e
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") not in _LEAF_RENAMES:
         found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise ArtifactError(f"{meta_file} is format {found!r}, this mjxbench reads {FORMAT!r}; re-export the policy")
+        raise ArtifactError(f"{meta_file} is format {found!r}, this mjxbench reads {sorted(_LEAF_RENAMES)}; "
+                            "re-export the policy")
     fields = [f.name for f in dataclasses.fields(ArtifactSpec) if f.name != "path"]
     missing = [f for f in fields if f not in meta]
     if missing:
@@ -264,6 +270,17 @@ def check_env(spec: ArtifactSpec, env) -> None:
         )
 
 
+def _current_leaves(spec: ArtifactSpec) -> list[list]:
+    """The stored leaf signature with its paths as the current format names them (_LEAF_RENAMES)."""
+    leaves = []
+    for path, shape, dtype in spec.params["leaves"]:
+        for old, new in _LEAF_RENAMES[spec.format]:
+            if path.endswith(old):
+                path = path[: -len(old)] + new
+        leaves.append([path, shape, dtype])
+    return leaves
+
+
 def read_params(spec: ArtifactSpec, like):
     """The stored params shaped like the template `like`; ArtifactError when corrupt or of another shape."""
     file = spec.path / spec.params["file"]
@@ -275,7 +292,7 @@ def read_params(spec: ArtifactSpec, like):
         raise ArtifactError(f"{file} is corrupt: its sha256 does not match {spec.path / META_FILE} "
                             f"({len(blob)} bytes, expected {spec.params.get('bytes')}); re-export or retrain the policy")
     wanted = _signature(like)
-    stored = spec.params["leaves"]
+    stored = _current_leaves(spec)
     if stored != wanted:
         diffs = [f"  {w[0]}: stored {s[2]}{tuple(s[1])}{'' if s[0] == w[0] else ' at ' + s[0]}, "
                  f"network needs {w[2]}{tuple(w[1])}" for s, w in zip(stored, wanted, strict=False) if s != w][:6]

@@ -89,7 +89,7 @@ def _checkpoint_dir(run_dir: pathlib.Path, step: int | None) -> tuple[pathlib.Pa
 
 def export_run(run_dir, out=None, step: int | None = None) -> pathlib.Path:
     """Write the policy artifact of a training run's checkpoint (default: the latest) -> its path."""
-    from mjxbench.agents import checkpoint as ckpt
+    from mjxbench.learn import state as ckpt
     from mjxbench.envs import make
 
     run_dir = pathlib.Path(run_dir)

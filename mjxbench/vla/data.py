@@ -28,11 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from mjxbench.agents.networks import suction_command
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.vla.backbone import cache_features, get_backbone, load_cached_features
-from mjxbench.vla.flow_head import Normalizer, normalize_batch
+from mjxbench.learn.features import suction_command
+from mjxbench.learn.normalize import Normalizer
+from mjxbench.learn.splits import episode_split
+from mjxbench.vla.flow_head import normalize_batch
 from mjxbench.vla.text import embed_instructions
 
 FEATURES_DIR = "features"
@@ -248,12 +250,9 @@ class Frames:
         return Frames(**arrays, lengths=tuple(self.lengths[e] for e in episodes))
 
     def split(self, val_fraction: float, seed: int) -> tuple[Frames, Frames | None]:
-        """(train, val) by episode; val is None when ``val_fraction`` leaves it empty."""
-        n_val = 0 if val_fraction == 0 or self.n_episodes < 2 else max(1, round(val_fraction * self.n_episodes))
-        n_val = min(n_val, self.n_episodes - 1)
-        order = np.random.default_rng(seed).permutation(self.n_episodes)
-        train = self.select(sorted(order[n_val:].tolist()))
-        return train, (self.select(sorted(order[:n_val].tolist())) if n_val else None)
+        """(train, val) by episode (mjxbench.learn.splits); val is None when ``val_fraction`` leaves it empty."""
+        train, val = episode_split(self.n_episodes, val_fraction, seed)
+        return self.select(train.tolist()), (self.select(val.tolist()) if len(val) else None)
 
 
 def load_frames(ds: Dataset, n: int | None = None, cfg: DataConfig = DataConfig()) -> Frames:
@@ -306,17 +305,10 @@ def action_chunks(frames: Frames, horizon: int) -> np.ndarray:
     return np.concatenate(chunks).astype(np.float32)
 
 
-def fit_normalizer(x: np.ndarray, min_half_range: float) -> Normalizer:
-    """Quantile normaliser (1st/99th percentile -> -1/+1) with a floor on each half-range."""
-    x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
-    q01, q99 = np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0)
-    center, half = (q01 + q99) / 2, np.maximum((q99 - q01) / 2, min_half_range)
-    return Normalizer.from_quantiles(center - half, center + half)
-
-
 def fit_normalizers(frames: Frames, cfg: DataConfig = DataConfig()) -> tuple[Normalizer, Normalizer]:
-    """(state_norm, action_norm) from the training frames."""
-    return fit_normalizer(frames.state, cfg.min_half_range), fit_normalizer(frames.action, cfg.min_half_range)
+    """(state_norm, action_norm) from the training frames: quantile normalisers (1st/99th percentile
+    -> -1/+1), each half-range at least cfg.min_half_range."""
+    return tuple(Normalizer.fit(x, "quantile", min_scale=cfg.min_half_range) for x in (frames.state, frames.action))
 
 
 def training_batch(

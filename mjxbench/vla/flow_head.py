@@ -39,7 +39,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+
+from mjxbench.learn.normalize import Normalizer
 
 Params = Any
 
@@ -360,53 +361,6 @@ def sample_actions(
 
     noise = jax.random.normal(key, (*batch_shape, cfg.horizon, cfg.action_dim))
     return jax.lax.fori_loop(0, steps, euler, noise)
-
-
-@struct.dataclass
-class Normalizer:
-    """Affine per-dimension normaliser ``(x - center) / scale``; a pytree stored with params.
-
-    ``mean_std`` maps the mean to 0 and one std to 1; ``quantile`` (openpi's choice for
-    actions) maps the 1st/99th percentiles to -1/+1.
-    """
-
-    center: jax.Array
-    scale: jax.Array
-
-    EPS = 1e-6  # openpi's guard for constant dimensions (e.g. a never-used suction channel)
-
-    @classmethod
-    def identity(cls, dim: int) -> Normalizer:
-        return cls(center=jnp.zeros((dim,)), scale=jnp.ones((dim,)))
-
-    @classmethod
-    def from_mean_std(cls, mean, std) -> Normalizer:
-        mean, std = jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32)
-        return cls(center=mean, scale=std + cls.EPS)
-
-    @classmethod
-    def from_quantiles(cls, q01, q99) -> Normalizer:
-        q01, q99 = jnp.asarray(q01, jnp.float32), jnp.asarray(q99, jnp.float32)
-        if bool(jnp.any(q99 < q01)):
-            raise ValueError(f"from_quantiles: q99 {q99} is below q01 {q01} somewhere; swap them.")
-        half = (q99 - q01 + cls.EPS) / 2
-        return cls(center=q01 + half, scale=half)
-
-    @classmethod
-    def fit(cls, data, mode: str = "quantile") -> Normalizer:
-        """Statistics over every axis but the last of ``data`` (e.g. all steps of all episodes)."""
-        x = np.asarray(data, np.float64).reshape(-1, np.shape(data)[-1])
-        if mode == "mean_std":
-            return cls.from_mean_std(x.mean(0), x.std(0))
-        if mode == "quantile":
-            return cls.from_quantiles(np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0))
-        raise ValueError(f"Normalizer.fit: mode={mode!r}; use 'quantile' or 'mean_std'.")
-
-    def normalize(self, x: jax.Array) -> jax.Array:
-        return (x - self.center) / self.scale
-
-    def unnormalize(self, x: jax.Array) -> jax.Array:
-        return x * self.scale + self.center
 
 
 def normalize_batch(batch: Mapping[str, Any], state_norm: Normalizer, action_norm: Normalizer) -> dict[str, Any]:

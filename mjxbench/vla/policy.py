@@ -27,13 +27,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn import state as ckpt
 from mjxbench.policies import Policy
 from mjxbench.policies.artifact import Family, register_family
 from mjxbench.policies.artifact import save as save_artifact
 from mjxbench.vla.backbone import get_backbone
 from mjxbench.vla.data import CAMERA_KEYS, obs_state
-from mjxbench.vla.flow_head import FlowHeadConfig, Normalizer
+from mjxbench.learn.normalize import Normalizer
+from mjxbench.vla.flow_head import FlowHeadConfig
 from mjxbench.vla.text import embed_instructions
 from mjxbench.vla.variants import TokenVariant, make_chunked_policy, make_policy_params, make_variant
 

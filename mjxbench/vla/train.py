@@ -2,7 +2,7 @@
 
 Every chunk of ``steps_per_chunk`` optimiser steps is one jitted ``lax.scan`` (uniform minibatches
 drawn on device from the normalised training examples of ``mjxbench.vla.data.training_batch``);
-``mjxbench.agents.checkpoint.run_resumable`` runs the chunks with a progress bar, orbax
+``mjxbench.learn.loop.run_resumable`` runs the chunks with a progress bar, orbax
 checkpoints and resume, and keeps one history row per chunk (mean training metrics over the chunk,
 the validation loss at its end with a fixed key, so the validation curve is comparable).
 
@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from flax import traverse_util
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn.loop import run_resumable
 from mjxbench.vla.lora import lora_init, lora_merge, trunk_targets
 
 
@@ -220,7 +220,7 @@ def fit(
         return shown
 
     t0 = time.perf_counter()
-    state, history = ckpt.run_resumable(
+    state, history = run_resumable(
         [("fit", timed_chunk, cfg.chunks)],
         state,
         directory=directory,

@@ -24,9 +24,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.vla.flow_head import (
     FlowHeadConfig,
-    Normalizer,
     ObservationEncoder,
     Params,
     Transformer,

@@ -1,0 +1,89 @@
+"""mjxbench.learn: the one episode split and the one Normalizer the RL agents and the VLA heads share,
+and the committed format-1 RL artifacts (normalisers stored as .mean/.std) loading as the current format."""
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from mjxbench.learn.demos import DemoSteps
+from mjxbench.learn.normalize import Normalizer
+from mjxbench.learn.splits import episode_split
+from mjxbench.vla.data import Frames
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def _frames(lengths):
+    n = sum(lengths)
+    episode = np.repeat(np.arange(len(lengths)), lengths).astype(np.float32)
+    col = lambda d: np.repeat(episode[:, None], d, 1)  # noqa: E731  (each row says its episode)
+    return Frames(agent_image=col(4), wrist_image=col(4), instruction=col(2), state=col(10), action=col(7),
+                  prev_action=col(7), phase=np.zeros(n, np.int32), lengths=tuple(lengths))
+
+
+@pytest.mark.parametrize("n,fraction,seed", [(10, 0.2, 0), (10, 0.2, 3), (7, 0.1, 1), (3, 0.9, 2)])
+def test_rl_and_vla_hold_out_the_same_episodes(n, fraction, seed):
+    train_eps, val_eps = episode_split(n, fraction, seed)
+    assert sorted([*train_eps, *val_eps]) == list(range(n))
+    assert 1 <= len(val_eps) <= n - 1 and len(val_eps) == min(n - 1, max(1, round(fraction * n)))
+    rl_train, rl_val = DemoSteps.synthetic(3, rows=5 * n, episodes=n).split(fraction, seed)
+    assert set(rl_val.episode) == set(val_eps) and set(rl_train.episode) == set(train_eps)
+    vla_train, vla_val = _frames([3 + i % 4 for i in range(n)]).split(fraction, seed)
+    assert set(vla_val.action[:, 0].astype(int)) == set(val_eps)
+    assert set(vla_train.action[:, 0].astype(int)) == set(train_eps)
+
+
+def test_split_edges():
+    assert [len(s) for s in episode_split(5, 0.0, 0)] == [5, 0]  # VLA: no validation asked
+    assert [len(s) for s in episode_split(1, 0.5, 0)] == [1, 0]
+    assert _frames([4]).split(0.5, 0)[1] is None
+    with pytest.raises(ValueError, match="needs >= 2 demonstrations, got 1"):
+        DemoSteps.synthetic(3, rows=4, episodes=1).split(0.5, 0)  # RL model selection needs held-out episodes
+    with pytest.raises(ValueError, match=r"val_fraction=1.0 must be in \[0, 1\)"):
+        episode_split(4, 1.0, 0)
+
+
+def test_normalizer_floors_the_scale_of_both_statistics():
+    x = np.random.default_rng(0).normal([1.0, -2.0, 0.0], [2.0, 0.5, 0.0], size=(1000, 3))
+    for stat in ("mean_std", "quantile"):
+        norm = Normalizer.fit(x, stat, min_scale=0.05)
+        assert float(norm.scale[2]) == pytest.approx(0.05) and float(norm.scale[0]) > 1.0
+        np.testing.assert_allclose(norm.unnormalize(norm.normalize(x)), x, atol=1e-4)
+    m = Normalizer.fit(x)  # the RL agents' default: mean/std, floor 1e-3
+    np.testing.assert_allclose(m.center, x.mean(0), atol=1e-5)
+    np.testing.assert_allclose(m.scale, np.maximum(x.std(0), 1e-3), rtol=1e-6)
+    with pytest.raises(ValueError, match="at least 2 samples"):
+        Normalizer.fit(x[:1])
+    with pytest.raises(ValueError, match="min_scale=0"):
+        Normalizer.fit(x, min_scale=0)
+
+
+@pytest.mark.parametrize("name", ["desk_mlp", "desk_dqn", "desk_hrl"])
+def test_committed_format_1_artifact_loads_its_normalisers(name):
+    from mjxbench.envs import make
+    from mjxbench.policies import load, read_spec
+
+    spec = read_spec(CHECKPOINTS / name)
+    assert spec.format == "mjxbench.policy/1", "re-exported: drop the format-1 rename and this test"
+    _, params = load(spec.path, make("desk", action_space=spec.action_space))
+    stored = json.loads((spec.path / "artifact.json").read_text())["normalizers"]
+    loaded = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        key = jax.tree_util.keystr(path)
+        head, _, field = key.rpartition(".")
+        if field in ("center", "scale"):
+            loaded.setdefault(head, {})[field] = np.asarray(leaf)
+    assert set(loaded) == set(stored)
+    for head, fields in stored.items():
+        np.testing.assert_allclose(loaded[head]["center"], fields["mean"], atol=1e-6)
+        np.testing.assert_allclose(loaded[head]["scale"], fields["std"], atol=1e-6)
+
+
+def test_vla_and_learn_do_not_import_the_rl_agents():
+    root = Path(__file__).resolve().parents[1] / "mjxbench"
+    offenders = [str(p.relative_to(root)) for sub in ("vla", "learn") for p in (root / sub).glob("*.py")
+                 if "from mjxbench.agents" in p.read_text() or "import mjxbench.agents" in p.read_text()]
+    assert not offenders, f"{offenders} import mjxbench.agents: move what they share into mjxbench.learn"
