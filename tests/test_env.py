@@ -9,6 +9,7 @@ import pytest
 from mjxbench.demos.expert import make_expert
 from mjxbench.envs import make
 from mjxbench.envs import success
+from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.scenes.template import Tolerances
 
 BATCH = 4
@@ -223,6 +224,31 @@ def test_align_predicate_and_symmetry():
     assert success.align(_piece((0, 0, 0), half_turn), target_q, placed, TOL, True)
     assert not success.align(_piece((0, 0, 0), half_turn), target_q, placed, TOL, False)
     assert not success.align(_piece((0, 0, 0), small), target_q, jnp.asarray(False), TOL, True)
+
+
+def test_touching_is_the_cup_on_the_rotated_top_face():
+    half, touch = (0.1, 0.05, 0.01), 0.012
+    quarter = jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])  # 90 deg about x: +z face looks along -y
+    rot = quat_to_mat(quarter)
+    on_face = lambda local: jnp.array([0.5, 0.2, 0.1]) + rot @ jnp.asarray(local)  # noqa: E731
+    assert success.touching(on_face([0.09, 0.04, 0.015]), jnp.array([0.5, 0.2, 0.1]), rot, half, touch)
+    assert not success.touching(on_face([0.11, 0.0, 0.015]), jnp.array([0.5, 0.2, 0.1]), rot, half, touch)  # off the edge
+    assert not success.touching(on_face([0.0, 0.0, 0.03]), jnp.array([0.5, 0.2, 0.1]), rot, half, touch)  # hovering
+    assert not success.touching(on_face([0.0, 0.0, -0.015]), jnp.array([0.5, 0.2, 0.1]), rot, half, touch)  # below the face
+
+
+def test_shaped_distance_reaches_then_carries_and_is_continuous_at_the_grasp():
+    half, piece, target = (0.1, 0.05, 0.01), jnp.array([0.5, 0.2, 0.1]), jnp.array([0.5, -0.3, 0.1])
+    top = success.grasp_point(piece, IDENTITY, half)
+    np.testing.assert_allclose(top, [0.5, 0.2, 0.11], atol=1e-7)
+    cup = top + jnp.array([0.0, 0.0, 0.3])
+    np.testing.assert_allclose(success.shaped_distance(cup, piece, IDENTITY, target, False, half), 0.3 + 0.5, atol=1e-6)
+    held = success.shaped_distance(top, piece, IDENTITY, target, True, half)
+    np.testing.assert_allclose(held, success.shaped_distance(top, piece, IDENTITY, target, False, half), atol=1e-7)
+    # Batched rows (DQN recomputes it over every demonstrated step at once).
+    rows = success.shaped_distance(jnp.stack([cup, top]), jnp.stack([piece, piece]), jnp.stack([IDENTITY, IDENTITY]),
+                                   jnp.stack([target, target]), jnp.array([False, True]), half)
+    np.testing.assert_allclose(rows, [0.8, 0.5], atol=1e-6)
 
 
 def test_stages_latch():

@@ -47,7 +47,7 @@ from mjxbench.learn.features import obs_features
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.placements import training_keys
-from mjxbench.envs.rotations import quat_to_mat
+from mjxbench.envs import success
 from mjxbench.policies import Policy, stateless
 from mjxbench.policies.artifact import Family, register_family
 from mjxbench.sharding import check_cpu_batch
@@ -126,18 +126,16 @@ class DQNConfig:
 
 # -- rewards from recorded demonstrations ---------------------------------------------------------
 def demo_distance(env, steps: DemoSteps) -> np.ndarray:
-    """(N,) the env's D after each demonstrated step, from the recorded observations.
+    """(N,) the env's D after each demonstrated step: its own rule (mjxbench.envs.success.shaped_distance)
+    on the recorded observations.
 
     The episodes record whether the panel is held and where the target is after each step, so
     this holds for perturbed targets too; `test_agents` checks it against the env's D.
     """
-    half = np.asarray(env.task.piece.size, np.float32)
-    obj = steps.next_obs[:, -7:]
-    pos, rot = obj[:, :3], np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(obj[:, 3:])))
-    top = pos + rot[:, :, 2] * half[2]
-    reach = np.linalg.norm(steps.next_ee[:, :3] - top, axis=1)
-    to_target = np.linalg.norm(pos - steps.target[:, :3], axis=1)
-    return np.where(steps.attached > 0.5, to_target, reach + to_target).astype(np.float32)
+    obj = steps.next_obs[:, -7:]  # the panel pose, last in the feature vector
+    distance = success.shaped_distance(steps.next_ee[:, :3], obj[:, :3], obj[:, 3:], steps.target[:, :3],
+                                       steps.attached > 0.5, env.task.piece.size)
+    return np.asarray(distance, np.float32)
 
 
 # -- inputs: what each Q-network sees -------------------------------------------------------------

@@ -309,13 +309,8 @@ class PanelEnv(brax_base.Env):
         return d.site_xpos[self._cup_site], mat_to_quat(d.site_xmat[self._cup_site])
 
     def _touching(self, d: mjx.Data) -> jnp.ndarray:
-        """The cup's tip lies on the piece's +z face (within touch_distance of it)."""
-        rot = d.xmat[self._piece_body]
-        local = rot.T @ (d.site_xpos[self._cup_site] - d.xpos[self._piece_body])
-        half = jnp.asarray(self.task.piece.size)
-        gap = local[2] - half[2]
-        inside = (jnp.abs(local[0]) <= half[0]) & (jnp.abs(local[1]) <= half[1])
-        return inside & (gap > -half[2]) & (gap < self.task.tolerances.touch_distance)
+        return success.touching(d.site_xpos[self._cup_site], d.xpos[self._piece_body], d.xmat[self._piece_body],
+                                self.task.piece.size, self.task.tolerances.touch_distance)
 
     def _weld_data_now(self, d: mjx.Data) -> jnp.ndarray:
         """Weld parameters holding the piece exactly where it is relative to the cup (no jump)."""
@@ -339,13 +334,8 @@ class PanelEnv(brax_base.Env):
         )
 
     def _distance(self, d: mjx.Data, attached) -> jnp.ndarray:
-        """The shaped reward's D: cup to grasp point, then piece to target (continuous at the grasp)."""
-        target_pos, _ = self._target_pose(d)
-        piece_pos = d.xpos[self._piece_body]
-        top = d.site_xpos[self.mj_model.site("piece_top").id]
-        to_target = jnp.linalg.norm(piece_pos - target_pos)
-        reach = jnp.linalg.norm(d.site_xpos[self._cup_site] - top)
-        return jnp.where(attached, to_target, reach + to_target)
+        return success.shaped_distance(d.site_xpos[self._cup_site], d.xpos[self._piece_body], d.xquat[self._piece_body],
+                                       d.site_xpos[self._target_site], attached, self.task.piece.size)
 
     def installation_force(self, model: mjx.Model, d: mjx.Data) -> jnp.ndarray:
         """Total normal force (N) between the piece and the target fixture at this instant."""
