@@ -36,7 +36,11 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.commands.collect_demos import Args as CollectArgs
+from mjxbench.commands.collect_demos import collect_to_store
+from mjxbench.learn import state as ckpt
+from mjxbench.learn.loop import run_cli
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.corpus import collect_corpus
 from mjxbench.demos.dataset import Dataset
@@ -49,15 +53,10 @@ from mjxbench.scenes.registry import get_task
 from mjxbench.vla import data as vdata
 from mjxbench.vla.policy import POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy
 from mjxbench.vla.policy import vla_params
-from mjxbench.vla.flow_head import Normalizer
 from mjxbench.vla.pretrain import corpus_frames, evaluate_heads, heads_program
 from mjxbench.vla.train import TrainConfig, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from collect_demos import Args as CollectArgs  # noqa: E402
-from collect_demos import collect_to_store  # noqa: E402
-from ship_policy import expected_rates  # noqa: E402
 
 METHODS = ("scratch", "full", "lora")
 STAGE_NAMES = ("corpus", "pretrain", "compare")  # "warmup" (compile the evaluation ahead) runs only when named
@@ -91,12 +90,13 @@ class Args:
     eval_max_steps: int | None = None  # None: twice the longest demonstration used
     result: pathlib.Path | None = None  # the comparison JSON; None: <out>/comparison.json
     evaluate: bool = True  # False: only train the compare heads (e.g. from scratch while the corpus is collected)
+    demo_seed: int = 0  # the train/validation split of every training set
     data: vdata.DataConfig = vdata.DataConfig()
 
 
 def _fit(variant, frames: vdata.Frames, norms, cfg: TrainConfig, directory: pathlib.Path, meta: dict,
-         data: vdata.DataConfig, base=None):
-    train_frames, val_frames = frames.split(data.val_fraction, data.split_seed)
+         data: vdata.DataConfig, demo_seed: int, base=None):
+    train_frames, val_frames = frames.split(data.val_fraction, demo_seed)
     state_norm, action_norm = norms if norms is not None else vdata.fit_normalizers(train_frames, data)
     train = vdata.training_batch(train_frames, variant, state_norm, action_norm)
     val = None if val_frames is None else vdata.training_batch(val_frames, variant, state_norm, action_norm)
@@ -144,7 +144,7 @@ def stage_pretrain(args: Args) -> pathlib.Path:
     meta = {"trainer": "pretrain_flow_head", "variant": variant.name, "stores": [p.name for p in stores],
             **{f"head.{k}": v for k, v in dataclasses.asdict(variant.config).items()},
             **{f"train.{k}": v for k, v in dataclasses.asdict(args.pretrain).items()}}
-    head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data)
+    head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data, args.demo_seed)
     policy_meta = {"scene": args.scene, "image_size": args.image_size, "wrist_size": args.image_size,
                    "backbone": args.data.backbone, "replan_every": replan_every(args),
                    "instruction": get_task(args.scene).instruction, "pretrained_on": "generated task corpus",
@@ -201,7 +201,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     if max(args.n_demos) > n_max:
         raise ValueError(f"--n-demos {args.n_demos} asks for more than --collect-demos {n_max} demonstrations")
     # Every count uses the first n of one store, so the 5 demos are among the 20.
-    store = CollectArgs(scene=args.scene, n=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
+    store = CollectArgs(scene=args.scene, n_demos=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
                         collect=CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps,
                                               image_size=args.image_size))
     ds = Dataset(collect_to_store(store))
@@ -218,7 +218,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
                     "from": None if method == "scratch" else str(pretrained),
                     **{f"train.{k}": v for k, v in dataclasses.asdict(cfg).items()}}
             head, trained = _fit(variant, frames, None if method == "scratch" else norms, cfg,
-                                 args.out / "compare" / f"{method}_{n}", meta, args.data,
+                                 args.out / "compare" / f"{method}_{n}", meta, args.data, args.demo_seed,
                                  base=None if method == "scratch" else base_head["model"])
             print(f"[compare] {method} n={n}: loss {trained.history[-1]['train_loss']:.4f}")
             heads.append(head)
@@ -242,10 +242,6 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         "rows": rows, **provenance(args),
     }
     path = write_result_json(args.result or args.out / "comparison.json", payload)
-    if args.artifact is not None and args.eval_rollouts >= 4:
-        # The shipped head's CI check (tests/test_cli_smoke.py) replays its zero-shot rates here.
-        zero_shot = {"per_rollout": rows[0]["per_rollout"], "seed": args.eval_seed, "max_steps": max_steps}
-        (args.artifact / "expected.json").write_text(json.dumps(expected_rates(zero_shot, 4), indent=2) + "\n")
     pct = lambda b: f"{100 * b['rate']:.0f}% [{100 * b['ci'][0]:.0f}, {100 * b['ci'][1]:.0f}]"  # noqa: E731
     for row in rows:
         print(f"  {row['method']:>22} n={row['n_demos']:>2}: pickup {pct(row['pickup'])}  place {pct(row['place'])}"
@@ -271,4 +267,4 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
-    ckpt.run_cli(main, tyro.cli(Args))
+    run_cli(main, tyro.cli(Args))

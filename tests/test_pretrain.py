@@ -6,9 +6,9 @@ import jax
 import numpy as np
 import pytest
 
-from mjxbench.agents.checkpoint import CheckpointError
+from mjxbench.learn.normalize import Normalizer
+from mjxbench.learn.state import CheckpointError
 from mjxbench.vla import data as vdata
-from mjxbench.vla.flow_head import Normalizer
 from mjxbench.vla.policy import export_artifact, restore_policy, save_policy
 from mjxbench.vla.pretrain import concat_frames
 from mjxbench.vla.variants import make_policy_params, make_variant
@@ -40,8 +40,8 @@ def test_concat_frames_keeps_episodes_in_order():
 
 def test_a_head_artifact_restores_as_a_fine_tuning_base(tmp_path):
     variant = make_variant("pi05", **TINY)
-    norms = (Normalizer.from_quantiles(-np.ones(vdata.STATE_DIM), 2 * np.ones(vdata.STATE_DIM)),
-             Normalizer.from_quantiles(-np.ones(7), np.ones(7)))
+    norms = (Normalizer(center=np.full(vdata.STATE_DIM, 0.5, np.float32), scale=np.full(vdata.STATE_DIM, 1.5, np.float32)),
+             Normalizer(center=np.zeros(7, np.float32), scale=np.ones(7, np.float32)))
     head = make_policy_params(variant, variant.init(jax.random.PRNGKey(1)), *norms)
     meta = {"scene": "desk", "image_size": 32, "wrist_size": 32, "backbone": "efficientnet_lite0",
             "replan_every": 4, "pretrained_on": "generated task corpus"}
