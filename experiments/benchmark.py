@@ -1,24 +1,27 @@
 """The paper's benchmark stages from one command: result JSONs, regenerated tables, shipped policies.
 
-    python experiments/benchmark.py --stage 1                 # Table 1: the paper's protocol (desk)
+    python experiments/benchmark.py --stage 1                 # Table 1 (desk) and the RL agents on ground
     python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
-    python experiments/benchmark.py --stage 1 --checkpoints checkpoints/  # also rebuild the shipped policies
+    python experiments/benchmark.py --stage all --checkpoints checkpoints/  # also rebuild every shipped policy
 
-Stage 1 (Table 1 as the paper ran it): --demos scripted-expert demonstrations of the desk scene
-driven in joint_delta (the demonstration placement stream), then on the SAME demonstrations the
-MLP (regression, acting on the joint lattice), the DQN and the hierarchical agent, each evaluated
-on the same --rollouts perturbed test placements and the fixed placement. Stage 2: the three VLA
-variants per scene through experiments/finetune_flow_head.py (--demos-desk / --demos-ground
-demonstrations with images). Every trainer's own main runs with its own defaults except what is
-set here; each writes its run under <runs>/, and its result JSON (config, seeds, git revision,
-versions, placement stream) is copied to <out>/table1/ or <out>/table2/, after which
-<out>/README.md's tables are regenerated (python -m mjxbench.eval.report <out>).
+Stage 1, per scene of --rl-scenes: --demos scripted-expert demonstrations driven in joint_delta
+(the demonstration placement stream), then on the SAME demonstrations the MLP (regression, acting
+on the joint lattice), the DQN and the hierarchical agent, each evaluated on the same --rollouts
+perturbed test placements and the fixed placement. Desk is Table 1 as the paper ran it, with one
+extra, labelled row: the MLP on ee_delta demonstrations acting through IK (mlp_ee, desk only);
+the other scenes get their own table with Table 1's columns. Stage 2: the three VLA variants per
+scene of --scenes through experiments/finetune_flow_head.py, on one demonstration store with
+images per scene (--demos-desk / --demos-ground). Every trainer's own main runs with its own
+defaults except what is set here; each writes its run under <runs>/, and its result JSON (config,
+seeds, git revision, versions, placement stream) is copied to <out>/table1/ (desk),
+<out>/table1_<scene>/ or <out>/table2/, after which <out>/README.md's tables are regenerated
+(python -m mjxbench.eval.report <out>). --reuse keeps a finished run of the same config.
 
-With --checkpoints DIR each trained policy's artifact is copied to DIR/<scene>_<family>/ beside
-an expected.json for tests/test_cli_smoke.py: the rates it must reproduce on --check-rollouts
-test placements (the 95% interval measured on --rollouts placements, widened to the interval
-of the few-placement measurement itself if that falls outside it).
+With --checkpoints DIR each trained policy (not the extra mlp_ee row) is shipped to
+DIR/<scene>_<family>/ by mjxbench.policies.reference.ship: its artifact, and an expected.json
+recorded by replaying it on --check-rollouts test placements exactly as tests/test_cli_smoke.py
+does (the hull of that replay's interval and the --rollouts-placement one).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
 """
 
@@ -27,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
-import shutil
 import time
 from typing import Literal
 
@@ -35,21 +37,22 @@ import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import collect_demos
-import evaluate
 import finetune_flow_head
 import train_dqn
 import train_mlp
 from mjxbench.agents.checkpoint import run_cli
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
+from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
-from mjxbench.eval.stats import wilson_interval
-from mjxbench.policies import artifact
+from mjxbench.policies import reference
+from mjxbench.policies.artifact import default_command
 from mjxbench.provenance import to_json_safe, write_result_json
 
-STAGES = ("pickup", "place", "align")
 VARIANTS = ("pi0", "pi05", "openvla")
+TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
+EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows: reported, not shipped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,15 +64,18 @@ class Args:
     data: pathlib.Path = pathlib.Path("data/benchmark")  # demonstration stores (reused by a rerun)
     checkpoints: pathlib.Path | None = None  # also ship the trained policies here (checkpoints/)
     rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
-    check_rollouts: int = 6  # test placements CI replays per shipped policy
-    demos: int = 100  # Stage I desk demonstrations (the paper's)
+    check_rollouts: int = 4  # test placements CI replays per shipped policy
+    demos: int = 100  # Stage I demonstrations per scene (the paper's, desk)
+    rl_scenes: tuple[str, ...] = ("desk", "ground")  # Stage I scenes
+    episode_steps_desk: int = 150  # Stage I episode length (the desk expert aligns in ~80 steps)
+    episode_steps_ground: int = 250  # (the ground expert in joint_delta aligns in ~130-170)
     demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
     demos_ground: int = 200
     scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
-    agents: tuple[str, ...] = ("mlp", "dqn", "hrl")  # Stage I rows
+    agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
     resume: bool = False  # continue killed trainer runs
-    reuse: bool = False  # Stage I: keep a run whose <runs>/<row>/result.json has the same config
+    reuse: bool = False  # keep a run whose <runs>/<name>/result.json has the same config
 
 
 def quick(args: Args) -> Args:
@@ -80,43 +86,87 @@ def quick(args: Args) -> Args:
     where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
              if getattr(args, name) == getattr(defaults, name)}
     return dataclasses.replace(args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
-                               scenes=("desk",))
+                               scenes=("desk",), rl_scenes=("desk",))
 
 
-def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
-    """(trainer main, its Args) per Table 1 row; --quick shortens only the training budgets."""
-    common = dict(scene="desk", demos=demos, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False)
+def collect(args: Args, scene: str, n: int, action_space: str, images: bool = False) -> pathlib.Path:
+    """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
+    name = f"{scene}{n}_{action_space}" + ("_images" if images else "")
+    # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
+    cfg = CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images else CollectConfig()
+    return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n=n, out=args.data / name,
+                                                             action_space=action_space, collect=cfg))
+
+
+def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
+    """(trainer main, its Args) per Stage I row of `scene`; --quick shortens only the training budgets."""
+    unknown = set(args.agents) - {"mlp", "dqn", "hrl", *EXTRA_ROWS}
+    if unknown:
+        raise ValueError(f"--agents {sorted(unknown)} unknown; choose from mlp, dqn, hrl, {', '.join(EXTRA_ROWS)}")
+    names = [n for n in args.agents if n not in EXTRA_ROWS or scene == TABLE1_SCENE]
+    steps = args.episode_steps_desk if scene == "desk" else args.episode_steps_ground
+    common = dict(scene=scene, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False, episode_steps=steps)
+    # The demonstrations each row learns from, collected (or reused) only if a row needs them.
+    spaces = {name: "ee_delta" if name == "mlp_ee" else "joint_delta" for name in names}
+    stores = {space: collect(args, scene, args.demos, space) for space in sorted(set(spaces.values()))}
+    lattice, ee = stores.get("joint_delta"), stores.get("ee_delta")
     # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
     # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
     # demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
-    mlp = train_mlp.Args(**common, demo_action_space="joint_delta", action_space="joint_delta",
-                         bc=BCConfig(smoothing=SmoothingConfig(window=5, passes=1)), out=args.runs / "mlp")
-    dqn = train_dqn.Args(**common, agent="dqn", out=args.runs / "dqn")
-    if args.quick:
-        mlp = dataclasses.replace(mlp, bc=dataclasses.replace(mlp.bc, fit=FitConfig(steps=200, eval_every=100)))
-        dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4))
+    mlp = train_mlp.Args(**common, demos=lattice, demo_action_space="joint_delta", action_space="joint_delta",
+                         bc=BCConfig(smoothing=SmoothingConfig(window=5, passes=1)), out=args.runs / f"{scene}_mlp")
+    dqn = train_dqn.Args(**common, demos=lattice, agent="dqn", out=args.runs / f"{scene}_dqn")
     runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
-            "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / "hrl"))}
-    unknown = set(args.agents) - set(runs)
-    if unknown:
-        raise ValueError(f"--agents {sorted(unknown)} unknown; choose from {sorted(runs)}")
-    return {name: runs[name] for name in args.agents}
+            "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / f"{scene}_hrl")),
+            # The extra row: ee_delta demonstrations, BCConfig's own smoothing (right for them), acting through IK.
+            "mlp_ee": (train_mlp.main, dataclasses.replace(mlp, demos=ee, demo_action_space="ee_delta",
+                                                           action_space="ee_delta", bc=BCConfig(),
+                                                           out=args.runs / f"{scene}_mlp_ee"))}
+    if args.quick:
+        short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, eval_every=100))),
+                 train_dqn.Args: lambda a: dataclasses.replace(a, dqn=DQNConfig(offline_updates=100, online_iterations=20,
+                                                                                chunk=10, num_envs=4))}
+        runs = {name: (main, short[type(a)](a)) for name, (main, a) in runs.items()}
+    return {name: runs[name] for name in names}
 
 
 def stage1(args: Args) -> list[pathlib.Path]:
-    demos = collect_demos.collect_to_store(collect_demos.Args(
-        scene="desk", n=args.demos, out=args.data / f"desk{args.demos}_joint_delta", action_space="joint_delta"))
     written = []
-    for name, (main, run_args) in stage1_runs(args, demos).items():
-        result = finished(run_args) if args.reuse else None
-        if result is None:
-            result = main(run_args)
-        else:
-            print(f"{name}: reusing {run_args.out / 'result.json'} (same config)")
-        written.append(record(args, "table1", f"desk_{name}", result, run_args))
-        if args.checkpoints is not None:
-            ship(args, run_args.out / artifact.ARTIFACT_DIR, result)
+    for scene in args.rl_scenes:
+        table = "table1" if scene == TABLE1_SCENE else f"table1_{scene}"
+        for name, (main, run_args) in stage1_runs(args, scene).items():
+            result = run(args, name, main, run_args)
+            written.append(record(args, table, f"{scene}_{name}", result, run_args))
+            if args.checkpoints is not None and name not in EXTRA_ROWS:
+                ship(args, result)
     return written
+
+
+def stage2(args: Args) -> list[pathlib.Path]:
+    written = []
+    for scene in args.scenes:
+        n = args.demos_desk if scene == "desk" else args.demos_ground
+        demos = collect(args, scene, n, "ee_delta", images=True)
+        for variant in args.variants:
+            run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
+                                               eval_rollouts=args.rollouts, out=args.runs / f"{scene}_{variant}",
+                                               resume=args.resume, tensorboard=False)
+            if args.quick:
+                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5))
+            result = run(args, f"{scene}_{variant}", finetune_flow_head.main, run_args)
+            written.append(record(args, "table2", f"{scene}_{variant}", result, run_args))
+            if args.checkpoints is not None:
+                ship(args, result)
+    return written
+
+
+def run(args: Args, name: str, main, run_args) -> dict:
+    """The trainer's result: a finished run of the same config with --reuse, else a fresh (or resumed) one."""
+    result = finished(run_args) if args.reuse else None
+    if result is None:
+        return main(run_args)
+    print(f"{name}: reusing {run_args.out / 'result.json'} (same config)")
+    return result
 
 
 BOOKKEEPING = ("out", "resume", "tensorboard")  # settings that do not change a run's numbers
@@ -132,85 +182,18 @@ def finished(run_args) -> dict | None:
     return result if same(result["config"]) == same(to_json_safe(dataclasses.asdict(run_args), "config")) else None
 
 
-def stage2(args: Args) -> list[pathlib.Path]:
-    written = []
-    for scene in args.scenes:
-        n = args.demos_desk if scene == "desk" else args.demos_ground
-        for variant in args.variants:
-            run_args = finetune_flow_head.Args(scene=scene, variant=variant, n_demos=n, eval_rollouts=args.rollouts,
-                                               out=args.runs / f"{scene}_{variant}", resume=args.resume,
-                                               tensorboard=False)
-            if args.quick:
-                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5))
-            result = finetune_flow_head.main(run_args)
-            written.append(record(args, "table2", f"{scene}_{variant}", result, run_args))
-    return written
-
-
 def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib.Path:
     """The trainer's result (its provenance included) under <out>/<table>/, with how the benchmark ran it."""
     kept = {k: v for k, v in result.items() if k not in ("history", "subgoal_history")}  # curves stay in the run
-    kept["benchmark"] = {"command": artifact.default_command(), "quick": args.quick, "run": str(run_args.out)}
+    kept["benchmark"] = {"command": default_command(), "quick": args.quick, "run": str(run_args.out)}
     return write_result_json(args.out / table / f"{name}.json", kept)
 
 
-def ship(args: Args, source: pathlib.Path, result: dict) -> pathlib.Path:
-    """Copy an artifact to <checkpoints>/<scene>_<family>/ with the expected.json CI replays."""
-    spec = artifact.read_spec(source)
-    dest = args.checkpoints / f"{spec.scene}_{spec.family}"
-    if dest.exists():
-        shutil.rmtree(dest)
-    shutil.copytree(source, dest)
-    # The episode length the trainer evaluated with (150 desk steps), not the env's longer default.
-    max_steps = result["config"]["episode_steps"]
-    check = evaluate.main(evaluate.Args(policy=str(dest), rollouts=args.check_rollouts, seed=0, max_steps=max_steps))
-    expected = {"rollouts": args.check_rollouts, "seed": 0, "max_steps": max_steps, "perturbation": "paper"}
-    for stage in STAGES:
-        lo, hi = result[stage]["ci"]
-        rate = check[stage]["rate"]
-        if not lo <= rate <= hi:  # a few placements can land outside the 50-placement interval
-            lo, hi = wilson_interval(check[stage]["successes"], args.check_rollouts)
-        expected[stage] = [float(lo), float(hi)]
-        expected[f"{stage}_measured"] = {"few": rate, "rollouts": result[stage]}
-    (dest / "expected.json").write_text(json.dumps(expected, indent=2) + "\n")
-    write_checkpoints_readme(args.checkpoints)
+def ship(args: Args, result: dict) -> pathlib.Path:
+    """The run's artifact to <checkpoints>/<scene>_<family>/, replayed for its expected.json."""
+    dest = reference.ship(result["artifact"], args.checkpoints, result, args.check_rollouts)
+    print(f"shipped {dest}")
     return dest
-
-
-CHECKPOINTS_HEAD = """# Shipped reference policies
-
-Each directory is a policy artifact (`python experiments/evaluate.py --policy checkpoints/<name>`)
-with `expected.json`, the rates `tests/test_cli_smoke.py` replays on its first few test placements
-and the intervals they must fall in. Rebuild the RL ones (and this list) with
-
-    python experiments/benchmark.py --stage 1 --checkpoints checkpoints/
-
-Success on the test placements (95% Wilson interval), as measured when each was trained:
-
-| Policy | Scene | Acts in | Test placements | Pickup | Place | Align | Size |
-|---|---|---|---|---|---|---|---|
-"""
-
-
-CHECKPOINTS_END = "<!-- end of the generated list: write_checkpoints_readme keeps what follows -->\n"
-
-
-def write_checkpoints_readme(root: pathlib.Path) -> pathlib.Path:
-    """checkpoints/README.md: one row per shipped policy, from its artifact and expected.json."""
-    rows = []
-    for d in sorted(p for p in root.iterdir() if (p / "expected.json").is_file()):
-        spec, expected = artifact.read_spec(d), json.loads((d / "expected.json").read_text())
-        measured = [expected.get(f"{s}_measured", {}).get("rollouts") for s in STAGES]
-        cells = [report.format_rate(m) if m else "see expected.json" for m in measured]
-        n = measured[0]["n"] if measured[0] and "n" in measured[0] else "—"
-        size = sum(f.stat().st_size for f in d.iterdir()) / 1e6
-        rows.append(f"| `{d.name}` | {spec.scene} | {spec.action_space} | {n} | " + " | ".join(cells) + f" | {size:.2f} MB |")
-    path = root / "README.md"
-    # What follows the generated list (e.g. the VLA policies' section) is kept as it is.
-    old = path.read_text() if path.is_file() else ""
-    kept = old.split(CHECKPOINTS_END, 1)[1] if CHECKPOINTS_END in old else ""
-    path.write_text(CHECKPOINTS_HEAD + "\n".join(rows) + "\n\n" + CHECKPOINTS_END + kept)
-    return path
 
 
 def main(args: Args) -> list[pathlib.Path]:

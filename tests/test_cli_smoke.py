@@ -3,12 +3,12 @@ tiny policy trained by the real trainer CLI (interrupted by SIGTERM, resumed) ev
 artifact.
 
 Shipped policies live in checkpoints/<scene>_<family>/: the artifact (artifact.json, params.npz)
-and expected.json, the rates it must reproduce on a few test placements:
+and expected.json (mjxbench.policies.reference): the evaluator config of the replay and, per
+stage, the interval its rate must fall in, recorded by running this very replay when the policy
+was shipped:
 
-    {"rollouts": 4, "seed": 0, "max_steps": null, "perturbation": "paper",
-     "pickup": [lo, hi], "place": [lo, hi], "align": [lo, hi]}
-
-(intervals recorded when the policy was trained, e.g. the 95% interval over 50 test placements).
+    {"rollouts": 4, "seed": 0, "max_steps": 150, "perturbation": "paper", "devices": 2,
+     "check_every": 25, "pickup": [lo, hi], "place": [lo, hi], "align": [lo, hi], ...}
 """
 
 import json
@@ -24,6 +24,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 import evaluate  # noqa: E402
+
+from mjxbench.policies import reference  # noqa: E402
 
 REQUIRED = {"scene", "policy", "n_rollouts", "seed", "stream", "pickup", "place", "align", "episode_length",
             "peak_force", "config", "git_rev", "versions", "tolerances"}
@@ -63,16 +65,12 @@ def test_shipped_policies_reproduce_their_rates(shipped):
             pytest.fail(f"{CHECKPOINTS} exists but holds no policy directory (<scene>_<family>/ with artifact.json "
                         "and expected.json)")
         pytest.skip(f"no policies shipped yet: {CHECKPOINTS} does not exist")
-    expected_file = shipped / "expected.json"
     assert (shipped / "artifact.json").is_file(), f"{shipped} holds no artifact.json"
-    assert expected_file.is_file(), f"{shipped} has no expected.json to check it against"
-    expected = json.loads(expected_file.read_text())
-    result = evaluate.main(evaluate.Args(policy=str(shipped), rollouts=expected["rollouts"], seed=expected["seed"],
-                                         max_steps=expected.get("max_steps"),
-                                         perturbation=expected.get("perturbation", "paper")))
+    expected = reference.expected(shipped)
+    result = reference.replay(shipped)
     assert result["stream"] == {"purpose": "test", "seed": expected["seed"]}
-    outside = {s: (result[s]["rate"], expected[s]) for s in STAGES
-               if not expected[s][0] <= result[s]["rate"] <= expected[s][1]}
+    assert result["n_rollouts"] == expected["rollouts"] >= 2
+    outside = reference.outside(result, expected)
     assert not outside, f"{shipped.name}: rates outside the recorded intervals {outside}"
 
 

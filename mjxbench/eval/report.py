@@ -4,8 +4,9 @@
     python -m mjxbench.eval.report results/            # regenerate the tables in results/README.md
     python -m mjxbench.eval.report results/ --check    # exit 1 when results/README.md is stale
 
-A results directory holds table1/*.json (Stage I: experiments/benchmark.py --stage 1) and
-table2/*.json (Stage II, the VLA variants); its README.md carries the generated tables (beside the
+A results directory holds table1/*.json (Stage I on desk: experiments/benchmark.py --stage 1),
+table1_<scene>/*.json (the Stage I agents on another scene) and table2/*.json (Stage II, the VLA
+variants); its README.md carries the generated tables (beside the
 paper's numbers) between two marker lines, and everything outside them is prose kept as written.
 
 Table 1 (paper: MLP vs DQN): Model | Pickup success (perturbed) | Pickup success (fixed) |
@@ -307,17 +308,24 @@ END = "<!-- end generated tables -->"
 
 
 def directory_tables(root: str | os.PathLike) -> str:
-    """The markdown tables of a results directory: Table 1 from table1/*.json, Table 2 from table2/*.json."""
+    """The markdown tables of a results directory: Table 1 from table1/*.json, Table 2 from
+    table2/*.json, and Table 1's columns for the Stage I agents on another scene from
+    table1_<scene>/*.json (the paper's Table 1 is desk only, so those have no paper rows)."""
     root = pathlib.Path(root)
-    sections = {1: sorted(root.glob("table1/*.json")), 2: sorted(root.glob("table2/*.json"))}
-    results = {k: [load_result(p) for p in paths] for k, paths in sections.items()}
-    everything = results[1] + results[2]
+    others = sorted(p.name for p in root.glob("table1_*") if p.is_dir())
+    sections = [("table1", "Table 1: MLP vs DQN (Stage I, desk)", table1, PAPER_TABLE1),
+                ("table2", "Table 2: VLA models (Stage II)", table2, PAPER_TABLE2),
+                *((d, f"Stage I agents on {d.removeprefix('table1_')} (Table 1's columns; not in the paper)", table1, None)
+                  for d in others)]
+    results = {d: [load_result(p) for p in sorted(root.glob(f"{d}/*.json"))] for d, *_ in sections}
+    everything = [r for rs in results.values() for r in rs]
     parts = [tolerance_header(everything), _interval_note(everything)] if everything else []
-    for k, title, table, paper in ((1, "Table 1: MLP vs DQN (Stage I, desk)", table1, PAPER_TABLE1),
-                                   (2, "Table 2: VLA models (Stage II)", table2, PAPER_TABLE2)):
-        measured = table(results[k]) if results[k] else f"(no results in {root.name}/table{k}/ yet)"
-        lines = [TABLE1_HEADER if k == 1 else TABLE2_HEADER, "|---|---|---|---|---|", *paper]
-        parts += [f"## {title}", "Measured:", measured, "The paper:", "\n".join(lines)]
+    for d, title, table, paper in sections:
+        measured = table(results[d]) if results[d] else f"(no results in {root.name}/{d}/ yet)"
+        parts += [f"## {title}", "Measured:", measured]
+        if paper is not None:
+            header = TABLE1_HEADER if table is table1 else TABLE2_HEADER
+            parts += ["The paper:", "\n".join([header, "|---|---|---|---|---|", *paper])]
     sources = [f"- `{pathlib.Path(r.path).relative_to(root).as_posix()}`: git {r.data.get('git_rev', 'not recorded')}, "
                f"stream {json.dumps(r.data.get('stream'))}" for r in everything]
     parts += ["## Sources", "\n".join(sources) or "(none yet)"]
