@@ -130,6 +130,9 @@ def write_readme(root: pathlib.Path) -> pathlib.Path:
     rows = []
     for d in sorted(p for p in root.iterdir() if (p / EXPECTED).is_file()):
         spec, exp = artifact.read_spec(d), expected(d)
+        if any("test" not in exp.get(f"{s}_measured", {}) for s in STAGES):
+            raise ValueError(f"{d / EXPECTED} was not written by reference.ship (no replay and test measurements): "
+                             f"re-record it with python experiments/ship_policy.py {d} --result <its test result JSON>")
         test = [exp[f"{s}_measured"]["test"] for s in STAGES]
         size = sum(f.stat().st_size for f in d.iterdir() if f.name != EXPECTED) / 2**20
         replayed = "/".join(str(exp[f"{s}_measured"]["replay"]["successes"]) for s in STAGES)
