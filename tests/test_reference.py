@@ -60,3 +60,6 @@ def test_readme_lists_each_shipped_policy_and_keeps_the_notes_below(tmp_path):
     text = reference.write_readme(tmp_path).read_text()
     assert "| `desk_mlp` | desk | joint_delta | 100 | 50 | 98% [90, 100] | 18% [10, 31] | 18% [10, 31] | 4/0/0 of 4 |" in text
     assert text.endswith(reference.README_END + "## Notes\nkept\n") and "old list" not in text
+    (dest / reference.EXPECTED).write_text(json.dumps({"rollouts": 4, "pickup": [0.5, 1.0], "pickup_observed": 1.0}))
+    with pytest.raises(ValueError, match="desk_mlp/expected.json was not written by reference.ship.*ship_policy.py"):
+        reference.write_readme(tmp_path)
