@@ -5,14 +5,14 @@
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage all --checkpoints checkpoints/  # also rebuild every shipped policy
 
-Stage 1, per scene of --rl-scenes: --demos scripted-expert demonstrations driven in joint_delta
+Stage 1, per scene of --rl-scenes: --n-demos scripted-expert demonstrations driven in joint_delta
 (the demonstration placement stream), then on the SAME demonstrations the MLP (regression, acting
-on the joint lattice), the DQN and the hierarchical agent, each evaluated on the same --rollouts
+on the joint lattice), the DQN and the hierarchical agent, each evaluated on the same --eval-rollouts
 perturbed test placements and the fixed placement. Desk is Table 1 as the paper ran it, with one
 extra, labelled row: the MLP on ee_delta demonstrations acting through IK (mlp_ee, desk only);
 the other scenes get their own table with Table 1's columns. Stage 2: the three VLA variants per
 scene of --scenes through experiments/finetune_flow_head.py, on one demonstration store with
-images per scene (--demos-desk / --demos-ground). Every trainer's own main runs with its own
+images per scene (--n-demos-desk / --n-demos-ground). Every trainer's own main runs with its own
 defaults except what is set here; each writes its run under <runs>/, and its result JSON (config,
 seeds, git revision, versions, placement stream) is copied to <out>/table1/ (desk),
 <out>/table1_<scene>/ or <out>/table2/, after which <out>/README.md's tables are regenerated
@@ -20,8 +20,8 @@ seeds, git revision, versions, placement stream) is copied to <out>/table1/ (des
 
 With --checkpoints DIR each trained policy (not the extra mlp_ee row) is shipped to
 DIR/<scene>_<family>/ by mjxbench.policies.reference.ship: its artifact, and an expected.json
-recorded by replaying it on --check-rollouts test placements exactly as tests/test_cli_smoke.py
-does (the hull of that replay's interval and the --rollouts-placement one).
+recorded by replaying it on --ci-rollouts test placements exactly as tests/test_cli_smoke.py
+does (the hull of that replay's interval and the --eval-rollouts-placement one).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
 """
 
@@ -36,11 +36,8 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-import collect_demos
-import finetune_flow_head
-import train_dqn
-import train_mlp
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.learn.loop import run_cli
+from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
 from mjxbench.demos.collect import CollectConfig
@@ -63,14 +60,15 @@ class Args:
     runs: pathlib.Path = pathlib.Path("runs/benchmark")  # trainer run directories (checkpoints, curves)
     data: pathlib.Path = pathlib.Path("data/benchmark")  # demonstration stores (reused by a rerun)
     checkpoints: pathlib.Path | None = None  # also ship the trained policies here (checkpoints/)
-    rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
-    check_rollouts: int = 4  # test placements CI replays per shipped policy
-    demos: int = 100  # Stage I demonstrations per scene (the paper's, desk)
+    eval_rollouts: int = 50  # perturbed test placements per policy (the paper's protocol)
+    ci_rollouts: int = 4  # test placements CI replays per shipped policy
+    n_demos: int = 100  # Stage I demonstrations per scene (the paper's, desk)
     rl_scenes: tuple[str, ...] = ("desk", "ground")  # Stage I scenes
     episode_steps_desk: int = 150  # Stage I episode length (the desk expert aligns in ~80 steps)
-    episode_steps_ground: int = 250  # (the ground expert in joint_delta aligns in ~130-170)
-    demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
-    demos_ground: int = 200
+    # Ground: the expert needs ~110 steps in ee_delta; its joint_delta length is not measured yet.
+    episode_steps_ground: int = 250
+    n_demos_desk: int = 100  # Stage II demonstrations per scene (the paper's 100 desk / 200 ground)
+    n_demos_ground: int = 200
     scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
@@ -85,7 +83,7 @@ def quick(args: Args) -> Args:
     defaults = Args()
     where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
              if getattr(args, name) == getattr(defaults, name)}
-    return dataclasses.replace(args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
+    return dataclasses.replace(args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2,
                                scenes=("desk",), rl_scenes=("desk",))
 
 
@@ -94,7 +92,7 @@ def collect(args: Args, scene: str, n: int, action_space: str, images: bool = Fa
     name = f"{scene}{n}_{action_space}" + ("_images" if images else "")
     # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
     cfg = CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images else CollectConfig()
-    return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n=n, out=args.data / name,
+    return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
                                                              action_space=action_space, collect=cfg))
 
 
@@ -105,10 +103,11 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
         raise ValueError(f"--agents {sorted(unknown)} unknown; choose from mlp, dqn, hrl, {', '.join(EXTRA_ROWS)}")
     names = [n for n in args.agents if n not in EXTRA_ROWS or scene == TABLE1_SCENE]
     steps = args.episode_steps_desk if scene == "desk" else args.episode_steps_ground
-    common = dict(scene=scene, eval_rollouts=args.rollouts, resume=args.resume, tensorboard=False, episode_steps=steps)
+    common = dict(scene=scene, eval_rollouts=args.eval_rollouts, resume=args.resume, tensorboard=False,
+                  episode_steps=steps)
     # The demonstrations each row learns from, collected (or reused) only if a row needs them.
     spaces = {name: "ee_delta" if name == "mlp_ee" else "joint_delta" for name in names}
-    stores = {space: collect(args, scene, args.demos, space) for space in sorted(set(spaces.values()))}
+    stores = {space: collect(args, scene, args.n_demos, space) for space in sorted(set(spaces.values()))}
     lattice, ee = stores.get("joint_delta"), stores.get("ee_delta")
     # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
     # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
@@ -123,9 +122,9 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
                                                            action_space="ee_delta", bc=BCConfig(),
                                                            out=args.runs / f"{scene}_mlp_ee"))}
     if args.quick:
-        short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, eval_every=100))),
+        short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, steps_per_chunk=100))),
                  train_dqn.Args: lambda a: dataclasses.replace(a, dqn=DQNConfig(offline_updates=100, online_iterations=20,
-                                                                                chunk=10, num_envs=4))}
+                                                                                steps_per_chunk=10, num_envs=4))}
         runs = {name: (main, short[type(a)](a)) for name, (main, a) in runs.items()}
     return {name: runs[name] for name in names}
 
@@ -145,11 +144,11 @@ def stage1(args: Args) -> list[pathlib.Path]:
 def stage2(args: Args) -> list[pathlib.Path]:
     written = []
     for scene in args.scenes:
-        n = args.demos_desk if scene == "desk" else args.demos_ground
+        n = args.n_demos_desk if scene == "desk" else args.n_demos_ground
         demos = collect(args, scene, n, "ee_delta", images=True)
         for variant in args.variants:
             run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
-                                               eval_rollouts=args.rollouts, out=args.runs / f"{scene}_{variant}",
+                                               eval_rollouts=args.eval_rollouts, out=args.runs / f"{scene}_{variant}",
                                                resume=args.resume, tensorboard=False)
             if args.quick:
                 run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5))
@@ -191,7 +190,7 @@ def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib
 
 def ship(args: Args, result: dict) -> pathlib.Path:
     """The run's artifact to <checkpoints>/<scene>_<family>/, replayed for its expected.json."""
-    dest = reference.ship(result["artifact"], args.checkpoints, result, args.check_rollouts)
+    dest = reference.ship(result["artifact"], args.checkpoints, result, args.ci_rollouts)
     print(f"shipped {dest}")
     return dest
 

@@ -4,7 +4,7 @@
     python experiments/ship_policy.py checkpoints/desk_pi0 --result results/table2/desk_pi0.json
 
 The artifact is copied to <checkpoints>/<scene>_<family>/ (unless it is already there), replayed
-on its first --rollouts test placements exactly as tests/test_cli_smoke.py replays it, and
+on its first --ci-rollouts test placements exactly as tests/test_cli_smoke.py replays it, and
 expected.json records that replay's config and, per stage, the hull of the replay's interval and
 the one in --result (the policy's evaluator result on its test placements, e.g. 50 of them); see
 mjxbench.policies.reference. experiments/benchmark.py --checkpoints ships every policy it trains
@@ -31,16 +31,16 @@ class Args:
     artifact: tyro.conf.Positional[pathlib.Path]  # a policy artifact (or a run directory holding one)
     result: pathlib.Path  # its evaluator result JSON on the test placements (a trainer's or evaluate.py's)
     checkpoints: pathlib.Path = ROOT / "checkpoints"
-    rollouts: int = 4  # test placements the CI check replays
+    ci_rollouts: int = 4  # test placements the CI check replays
 
 
 def main(args: Args) -> pathlib.Path:
     test = json.loads(args.result.read_text())
-    dest = reference.ship(args.artifact, args.checkpoints, test, args.rollouts)
+    dest = reference.ship(args.artifact, args.checkpoints, test, args.ci_rollouts)
     exp = reference.expected(dest)
     print(f"{dest}: " + "  ".join(
         f"{s} {format_rate(test[s])} over {test[s]['n']}, replay {exp[f'{s}_measured']['replay']['successes']}/"
-        f"{args.rollouts} -> [{exp[s][0]:.2f}, {exp[s][1]:.2f}]" for s in reference.STAGES))
+        f"{args.ci_rollouts} -> [{exp[s][0]:.2f}, {exp[s][1]:.2f}]" for s in reference.STAGES))
     return dest
 
 
