@@ -8,6 +8,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -100,3 +101,30 @@ def test_user_registration_of_a_builtin_name_before_first_use_stays():
         "assert {'desk', 'ground'} <= set(registered_tasks())\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+
+
+def test_physics_option_sets_mujoco_and_refuses_bad_values():
+    from mjxbench.scenes import PHYSICS, PhysicsConfig
+
+    default = make("desk")
+    assert default.task.physics == PHYSICS["default"] == PhysicsConfig()
+    assert default.mj_model.opt.timestep == 0.005 and default.task.n_substeps == 10
+    env = make("desk", physics={"sim_dt": 0.01, "iterations": 3, "ls_iterations": 4, "cone": "elliptic", "solver": "CG",
+                                "disable": ("warmstart",), "max_contact_points": 8})
+    opt = env.mj_model.opt
+    assert opt.timestep == 0.01 and env.task.n_substeps == 5 and env.task.sim_dt == 0.01
+    assert (opt.iterations, opt.ls_iterations) == (3, 4)
+    assert opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and opt.solver == mujoco.mjtSolver.mjSOL_CG
+    assert opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert opt.disableflags == mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    assert env.mj_model.numeric("max_contact_points").data[0] == 8
+    for name, preset in PHYSICS.items():
+        assert make("ground", physics=name).task.physics == preset
+    with pytest.raises(ValueError, match="unknown physics preset 'quick'"):
+        make("desk", physics="quick")
+    with pytest.raises(ValueError, match="integrator='Implicit'"):
+        PhysicsConfig(integrator="Implicit")
+    with pytest.raises(ValueError, match=r"unknown flag\(s\) \['gravity_off'\]"):
+        PhysicsConfig(disable=("gravity_off",))
+    with pytest.raises(ValueError, match="ctrl_dt=0.05 must be a whole multiple of sim_dt=0.03"):
+        make("desk", physics={"sim_dt": 0.03})

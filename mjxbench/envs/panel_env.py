@@ -29,6 +29,7 @@ from mjxbench.scenes.template import (
     _site_world_pose,
     compile_task,
 )
+from mjxbench.scenes.physics import PhysicsConfig, as_physics
 from mjxbench.scenes.registry import get_task
 
 OBS_KEYS = ("force", "joints", "object", "ee", "target", "suction")
@@ -411,10 +412,17 @@ def make(
     perturbation: str | PerturbationConfig | dict | None = None,
     episode_steps: int | None = None,
     controller: ctl.ControllerConfig | None = None,
+    physics: str | PhysicsConfig | dict | None = None,
     **task_overrides: Any,
 ) -> PanelEnv:
-    """Build a registered task's env; `task_overrides` replace InstallationTask fields."""
+    """Build a registered task's env; `task_overrides` replace InstallationTask fields.
+
+    `physics` replaces the task's MuJoCo settings: a preset name from `mjxbench.scenes.PHYSICS`
+    (e.g. "fast"), a dict of PhysicsConfig fields or a PhysicsConfig.
+    """
     task = get_task(name)
+    if physics is not None:
+        task = dataclasses.replace(task, physics=as_physics(physics))
     if task_overrides:
         valid = {f.name for f in dataclasses.fields(task)}
         unknown = sorted(set(task_overrides) - valid)

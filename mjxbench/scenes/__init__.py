@@ -1,4 +1,5 @@
 from mjxbench.scenes.arms import ARMS, PANDA, UR5E, ArmSpec, DHRow
+from mjxbench.scenes.physics import PHYSICS, PhysicsConfig
 from mjxbench.scenes.template import (
     PERTURBATIONS,
     Box,

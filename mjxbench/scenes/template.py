@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 
 from mjxbench.scenes.arms import ArmSpec, _fmt, actuator_elements, build_arm
+from mjxbench.scenes.physics import PhysicsConfig
 
 Vec3 = tuple[float, float, float]
 
@@ -143,11 +144,9 @@ class InstallationTask:
     cup_radius: float = 0.03
     # the piece's rectangle looks the same turned 180 deg about its normal
     symmetric_yaw: bool = True
-    sim_dt: float = 0.005
     ctrl_dt: float = 0.05  # 20 Hz, the paper's end-effector teleoperation rate
     episode_steps: int = 300
-    solver_iterations: int = 5
-    ls_iterations: int = 8
+    physics: PhysicsConfig = PhysicsConfig()
     extra_xml: str = ""  # extra worldbody elements (visual dressing), as an MJCF fragment
 
     def __post_init__(self):
@@ -173,6 +172,10 @@ class InstallationTask:
     @property
     def n_substeps(self) -> int:
         return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def sim_dt(self) -> float:
+        return self.physics.sim_dt
 
     @property
     def home(self) -> np.ndarray:
@@ -226,15 +229,22 @@ def _fixture_element(parent: ET.Element, fixture: Fixture, mocap: bool) -> list[
 def build_mjcf(task: InstallationTask) -> str:
     root = ET.Element("mujoco", model=task.name)
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    ET.SubElement(
+    physics = task.physics
+    option = ET.SubElement(
         root,
         "option",
-        timestep=f"{task.sim_dt}",
-        iterations=f"{task.solver_iterations}",
-        ls_iterations=f"{task.ls_iterations}",
-        integrator="implicitfast",
-        cone="pyramidal",
+        timestep=f"{physics.sim_dt}",
+        iterations=f"{physics.iterations}",
+        ls_iterations=f"{physics.ls_iterations}",
+        integrator=physics.integrator,
+        cone=physics.cone,
+        solver=physics.solver,
     )
+    if physics.disable:
+        ET.SubElement(option, "flag", {name: "disable" for name in physics.disable})
+    if physics.max_contact_points is not None:
+        custom = ET.SubElement(root, "custom")
+        ET.SubElement(custom, "numeric", name="max_contact_points", data=str(physics.max_contact_points))
     # Collisions only through explicit pairs: contype/conaffinity 0 everywhere by default.
     default = ET.SubElement(root, "default")
     ET.SubElement(default, "geom", contype="0", conaffinity="0", solref="0.005 1")
