@@ -1,6 +1,9 @@
 """Build both scenes, evaluate the scripted expert and the random/no-op baselines, print a summary.
 
     python experiments/quickstart.py [--rollouts 8] [--out runs/quickstart.json]
+
+The three policies of a scene share one rollout program (`switch_policy`: which one acts is
+data), so each scene traces and compiles (or loads from the cache) once.
 """
 
 import dataclasses
@@ -10,10 +13,11 @@ from pathlib import Path
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax.numpy as jnp
 from mjxbench.demos.expert import make_expert
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
-from mjxbench.policies import noop_policy, random_policy
+from mjxbench.policies import noop_policy, random_policy, switch_policy
 from mjxbench.provenance import provenance, write_result_json
 
 
@@ -32,14 +36,18 @@ def main(args: Args) -> None:
         m = env.mj_model
         print(f"[{scene}] {env.task.arm.name}: {m.nq} qpos, {m.ngeom} geoms, {m.npair} contact pairs, "
               f"{env.task.n_substeps} x {env.task.sim_dt}s substeps per {env.task.ctrl_dt}s step")
-        for name, policy in (("expert", make_expert(env)), ("random", random_policy(env)), ("noop", noop_policy(env))):
+        names = ("expert", "random", "noop")
+        policy = switch_policy(make_expert(env), random_policy(env), noop_policy(env))
+        evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.rollouts, seed=args.seed))
+        for index, name in enumerate(names):
             t0 = time.perf_counter()
-            result = Evaluator(env, policy, EvalConfig(n_rollouts=args.rollouts, seed=args.seed)).evaluate(None)
+            result = evaluator.evaluate((jnp.int32(index), (None,) * len(names)))
             result.update(policy=name, wall_seconds=time.perf_counter() - t0)
             result.pop("per_rollout")
             rows.append(result)
             print(f"  {name:7s} pickup {result['pickup']['rate']:.0%}  place {result['place']['rate']:.0%}  "
-                  f"align {result['align']['rate']:.0%}  ({result['wall_seconds']:.0f}s incl. compile)")
+                  f"align {result['align']['rate']:.0%}  ({result['wall_seconds']:.1f}s"
+                  f"{', incl. compile' if index == 0 else ''})")
     tol = rows[0]["tolerances"]
     print(f"tolerances: lift {tol['lift_height']} m, place {tol['place_pos']} m, align {tol['align_angle']} rad")
     write_result_json(args.out, {"results": rows, **provenance(args)})

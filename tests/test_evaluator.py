@@ -13,7 +13,7 @@ import pytest
 from mjxbench.demos.expert import make_expert
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, rollout_keys
-from mjxbench.policies import Policy, noop_policy, random_policy
+from mjxbench.policies import Policy, noop_policy, random_policy, switch_policy
 
 N, STEPS = 8, 100
 EXPERT, NOOP, RANDOM, EXPERT_IF_RIGHT = range(4)
@@ -24,7 +24,7 @@ def env():
     return make("desk", perturbation="paper")
 
 
-def switch_policy(env):
+def four_behaviours(env):
     """One compiled program for four behaviours: params picks expert, noop, random, or the expert
     only in rollouts whose panel starts right of nominal (a known subset of the seeds)."""
     expert, noop, rand = make_expert(env), noop_policy(env), random_policy(env)
@@ -47,7 +47,7 @@ def switch_policy(env):
 @pytest.fixture(scope="module")
 def evaluator(env):
     # check_every=30 does not divide STEPS: the padded last chunk is exercised too.
-    return Evaluator(env, switch_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=30))
+    return Evaluator(env, four_behaviours(env), EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=30))
 
 
 def test_expert_succeeds_and_baselines_do_not(evaluator):
@@ -138,6 +138,26 @@ def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
     sharded = json.load(open(tmp_path / "out.json"))
     single = Evaluator(env, random_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=20, devices=1)).outcomes(None)
     _assert_same_outcomes(single, {k: np.asarray(v, dtype=np.asarray(single[k]).dtype) for k, v in sharded.items()})
+
+
+def test_switch_policy_acts_as_the_indexed_policy_and_keeps_the_others_carries(env):
+    """quickstart.py evaluates expert, random and no-op through one program: the index is data."""
+    policies = (make_expert(env), random_policy(env), noop_policy(env))
+    policy = switch_policy(*policies)
+    obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
+    key = jax.random.PRNGKey(1)
+    carry = policy.init((0, (None,) * 3), obs, key)
+    act = jax.jit(lambda i, c: policy.apply((i, (None,) * 3), obs, c, key))
+    for i, p in enumerate(policies):
+        action, new = act(jnp.int32(i), carry)
+        want, want_carry = p.apply(None, obs, carry[i], key)
+        np.testing.assert_allclose(np.asarray(action), np.asarray(want), rtol=1e-6, atol=1e-6)
+        for j, (before, after) in enumerate(zip(carry, new, strict=True)):
+            expected = want_carry if j == i else before
+            for a, b in zip(jax.tree_util.tree_leaves(after), jax.tree_util.tree_leaves(expected), strict=True):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="at least one policy"):
+        switch_policy()
 
 
 def test_bad_config_is_named():

@@ -3,8 +3,8 @@
     from mjxbench.policies import Policy, stateless, load, save
 """
 
-from mjxbench.policies.core import Policy, noop_policy, random_policy, stateless
+from mjxbench.policies.core import Policy, noop_policy, random_policy, stateless, switch_policy
 from mjxbench.policies.artifact import ArtifactError, ArtifactSpec, load, read_spec, save
 
-__all__ = ["Policy", "stateless", "random_policy", "noop_policy", "ArtifactError", "ArtifactSpec", "load", "read_spec",
+__all__ = ["Policy", "stateless", "switch_policy", "random_policy", "noop_policy", "ArtifactError", "ArtifactSpec", "load", "read_spec",
            "save"]

@@ -36,3 +36,32 @@ def noop_policy(env) -> Policy:
     if env.action_space == "joint_delta":
         return stateless(lambda p, obs, key: jnp.zeros((), jnp.int32))
     return stateless(lambda p, obs, key: jnp.zeros(7).at[6].set(-1.0))
+
+
+def switch_policy(*policies: Policy) -> Policy:
+    """One Policy over several: params = (index, (params of each)), index a traced int.
+
+    A rollout program built with it serves every policy it holds: evaluating the next one
+    changes only data, so nothing is traced or compiled again. Only the indexed policy's
+    `apply` runs (`lax.switch`, the index is the same for the whole batch); each keeps its own
+    carry.
+    """
+    if not policies:
+        raise ValueError("switch_policy needs at least one policy.")
+
+    def init(params, obs, key):
+        return tuple(p.init(sub, obs, key) for p, sub in zip(policies, params[1], strict=True))
+
+    def apply(params, obs, carry, key):
+        index, subs = params
+
+        def branch(i):
+            def run(carry):
+                action, new = policies[i].apply(subs[i], obs, carry[i], key)
+                return action, carry[:i] + (new,) + carry[i + 1:]
+
+            return run
+
+        return jax.lax.switch(index, [branch(i) for i in range(len(policies))], carry)
+
+    return Policy(init, apply)
