@@ -1,11 +1,11 @@
 """What each cheaper physics setting trades: speed against expert success and agreement with C MuJoCo.
 
     MJXBENCH_CACHE_DIR=0 python benchmarks/physics_trades.py [--scenes desk ground]
-        [--settings default ls_iterations=4 sim_dt=0.01,iterations=3 fast] [--rollouts 100]
+        [--settings reference ls_iterations=4 sim_dt=0.01,iterations=3 fast] [--rollouts 100]
         [--batches 64 256] [--out results/physics_trades.json]
 
 A setting is a preset name of `mjxbench.scenes.PHYSICS` or comma-separated PhysicsConfig fields
-over the default (`disable=eulerdamp+warmstart` for tuples). Per scene and setting, with the
+over the reference (`disable=eulerdamp+warmstart` for tuples). Per scene and setting, with the
 cache off so compile seconds are real:
 
 - the scripted expert on `--rollouts` test placements (the evaluator's rollout function and
@@ -13,7 +13,7 @@ cache off so compile seconds are real:
   physics steps/s at that batch, pickup / place / align rates;
 - agreement: every recorded control step is replayed in C MuJoCo from the same MJX state with
   the same servo targets and suction weld, (a) with the same settings (does MJX step this model
-  as MuJoCo does) and (b) with the default physics (how far the setting moves the physics);
+  as MuJoCo does) and (b) with the reference physics (how far the setting moves the physics);
   errors of the piece position (mm) and the arm joints (mrad) after one control step, median /
   95th percentile / max over the steps;
 - `--batches`: env_throughput.py's program (physics steps/s, compile) at those batches.
@@ -48,7 +48,7 @@ from mjxbench.sharding import batch_sharding, devices_for
 @dataclasses.dataclass(frozen=True)
 class Args:
     scenes: tuple[str, ...] = ("desk", "ground")
-    settings: tuple[str, ...] = ("default",)
+    settings: tuple[str, ...] = ("reference",)
     rollouts: int = 100
     batches: tuple[int, ...] = ()
     steps: int = 20  # control steps per timed env_throughput call
@@ -56,7 +56,7 @@ class Args:
 
 
 def parse_setting(text: str) -> PhysicsConfig:
-    """A preset name, or "field=value,field=value" over the default PhysicsConfig."""
+    """A preset name, or "field=value,field=value" over the reference PhysicsConfig."""
     if text in PHYSICS:
         return PHYSICS[text]
     default = PhysicsConfig()
@@ -89,7 +89,7 @@ def expert_rollouts(env, n: int) -> tuple[dict, dict, dict]:
     rollout = make_rollout(env, make_expert(env), env.episode_steps, record=True, observe=_snapshot)
     sharding = batch_sharding(devices_for(n))
     replicated = NamedSharding(sharding.mesh, PartitionSpec())
-    fn = jax.jit(jax.vmap(rollout, in_axes=(None, 0)), in_shardings=(replicated, sharding), out_shardings=sharding)
+    fn = jax.jit(rollout, in_shardings=(replicated, sharding), out_shardings=sharding)
     keys = jax.device_put(rollout_keys(0, np.arange(n)), sharding)
     t0, c0 = time.perf_counter(), time.process_time()
     compiled = fn.lower(None, keys).compile()
@@ -136,10 +136,10 @@ def measure(scene: str, setting: str, args: Args) -> dict:
     load0 = os.getloadavg()[0]
     outcome, traj, timing = expert_rollouts(env, args.rollouts)
     valid = np.asarray(traj["valid"])
-    reference = make(scene, perturbation="paper")
+    reference = make(scene, perturbation="paper", physics="reference")
     agreement = {
         "same_settings": replay_errors(env, compile_task(env.task), env.task.n_substeps, traj, valid),
-        "default_physics": replay_errors(env, compile_task(reference.task), reference.task.n_substeps, traj, valid),
+        "reference_physics": replay_errors(env, compile_task(reference.task), reference.task.n_substeps, traj, valid),
     }
     throughput = []
     for batch in args.batches:
@@ -157,7 +157,7 @@ def measure(scene: str, setting: str, args: Args) -> dict:
 def _row_text(r: dict) -> str:
     e, a = r["expert"], r["agreement"]
     agree = " | ".join(f"{a[k]['piece_mm']['median']:.2f} / {a[k]['piece_mm']['p95']:.2f} / {a[k]['joint_mrad']['p95']:.2f}"
-                       for k in ("same_settings", "default_physics"))
+                       for k in ("same_settings", "reference_physics"))
     tput = ", ".join(f"{t['batch']}: {t['physics_steps_per_s']:,.0f} ({t['compile_s']:.0f} s)" for t in r["throughput"])
     return (f"| {r['scene']} | {r['setting']} | {r['pickup']:.0%} / {r['place']:.0%} / {r['align']:.0%} | {r['unstable']} "
             f"| {e['compile_s']:.0f} ({e['compile_cpu_s']:.0f}) | {e['run_s']:.1f} ({e['run_cpu_s']:.1f}) "
@@ -171,7 +171,7 @@ def main(args: Args) -> None:
           f"load {os.getloadavg()[0]:.1f}")
     print("| scene | setting | expert pickup / place / align | unstable | compile wall (CPU) s | run wall (CPU) s "
           "| physics steps/s (expert batch) | C same settings: piece mm median / p95, joints mrad p95 "
-          "| C default physics: same | env_throughput batch: steps/s (compile) | load |")
+          "| C reference physics: same | env_throughput batch: steps/s (compile) | load |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for scene in args.scenes:

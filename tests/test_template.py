@@ -107,7 +107,7 @@ def test_physics_option_sets_mujoco_and_refuses_bad_values():
     from mjxbench.scenes import PHYSICS, PhysicsConfig
 
     default = make("desk")
-    assert default.task.physics == PHYSICS["default"] == PhysicsConfig()
+    assert default.task.physics == PHYSICS["reference"] == PhysicsConfig()
     assert default.mj_model.opt.timestep == 0.005 and default.task.n_substeps == 10
     env = make("desk", physics={"sim_dt": 0.01, "iterations": 3, "ls_iterations": 4, "cone": "elliptic", "solver": "CG",
                                 "disable": ("warmstart",), "max_contact_points": 8})

@@ -1,9 +1,10 @@
 """A scene's MuJoCo physics settings (solver, integrator, cone, step size), as named presets.
 
-`make(scene, physics="fast")` builds the same scene with cheaper settings; `"default"` is the
-physics every shipped policy in checkpoints/ was trained on, so it stays the default until
-those are retrained. The trade each preset makes (steps/s, expert success, agreement with
-C MuJoCo) is measured by `benchmarks/physics_trades.py` and recorded in benchmarks/RESULTS.md.
+`make(scene, physics="fast")` builds the same scene with cheaper settings; `"reference"` (the
+field defaults) is the physics every shipped policy in checkpoints/ was trained on, so it stays
+every task's default until those are retrained. The trade each preset makes (steps/s, expert
+success, agreement with C MuJoCo) is measured by `benchmarks/physics_trades.py` and recorded in
+benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -50,7 +51,11 @@ class PhysicsConfig:
 
 
 PHYSICS = {
-    "default": PhysicsConfig(),
+    "reference": PhysicsConfig(),  # 10 substeps of 5 ms per 50 ms control step
+    # Half the substeps (5 of 10 ms): a control step costs ~0.5x the reference's CPU time; the
+    # expert keeps 100 % on desk's 100 test placements, 98 % place/align on ground's
+    # (benchmarks/RESULTS.md, "Physics trades"). Line-search iterations 8 -> 4 bought nothing.
+    "fast": PhysicsConfig(sim_dt=0.01),
 }
 
 
