@@ -109,11 +109,13 @@ def main(args: Args) -> dict:
     seeds = list(range(args.seeds))
     keys, alphas = run_keys(args.dqn, seeds)
     state = jax.jit(jax.vmap(trainer.init))(keys, alphas)
-    def chunk(fn):
+    def chunk(fn, place=lambda tree: tree):
         jitted = jax.jit(jax.vmap(fn, in_axes=(0, None, None)))
-        return lambda s: jitted(s, trainer.demo, trainer.val)
+        return lambda s: jitted(*place((s, trainer.demo, trainer.val)))
 
-    stages = [("offline", chunk(trainer.offline), trainer.offline_chunks), ("online", chunk(trainer.online), trainer.online_chunks)]
+    # The online phase splits its envs over the host's devices; a resumed state arrives on one.
+    stages = [("offline", chunk(trainer.offline), trainer.offline_chunks),
+              ("online", chunk(trainer.online, trainer.place), trainer.online_chunks)]
 
     def postfix(stage, row):
         shown = {"td": np.mean(row["td"]), "val_acc": np.mean(row["val_accuracy"])}

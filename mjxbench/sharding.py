@@ -43,3 +43,24 @@ def check_cpu_batch(batch: int, n_devices: int, what: str) -> None:
             f"batches above {MAX_CPU_BATCH_PER_DEVICE} per device. Use at most "
             f"{MAX_CPU_BATCH_PER_DEVICE * n_devices} (e.g. EvalConfig.chunk_size), or a GPU."
         )
+
+
+def split_batch(fn, n_devices: int):
+    """`fn` over arguments with a leading batch axis, run as one shard per local device.
+
+    For use inside a larger jitted program (e.g. a trainer's scan) where only the env work
+    should be split; `jax.vmap` of the result splits the same axis of every run. Arguments
+    and results must then live on (or be replicated over) those devices: `replicate`.
+    """
+    if n_devices == 1:
+        return fn
+    return jax.shard_map(fn, mesh=batch_sharding(n_devices).mesh, in_specs=PartitionSpec(AXIS),
+                         out_specs=PartitionSpec(AXIS), check_vma=False)
+
+
+def replicate(tree, n_devices: int):
+    """A full copy of `tree` on each of the first `n_devices` local devices (inputs of a split program).
+
+    Arrays a jitted one-device program returned, or a checkpoint restored, are committed to
+    one device, which a program over several refuses."""
+    return jax.device_put(tree, NamedSharding(batch_sharding(n_devices).mesh, PartitionSpec()))

@@ -101,7 +101,7 @@ def trained(desk):
         history.append(jax.device_get(metrics))
     online = jax.jit(jax.vmap(online_trainer.online, in_axes=(0, None, None)))
     return {"trainer": online_trainer, "state": state, "history": history,
-            "online": lambda s: online(s, online_trainer.demo, online_trainer.val)}
+            "online": lambda s: online(*online_trainer.place((s, online_trainer.demo, online_trainer.val)))}
 
 
 def test_recomputed_demo_reward_matches_env(desk):
@@ -169,6 +169,22 @@ def test_online_phase_and_resume_equivalence(desk, trained, tmp_path):
     same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), straight, resumed)
     assert all(jax.tree_util.tree_leaves(same)), "resumed run diverged from the uninterrupted one"
     assert resumed_history == history
+
+
+def test_online_phase_split_over_two_devices_matches_one(desk, trained):
+    """The online envs split over the 2 host devices conftest forces give one device's numbers."""
+    assert trained["trainer"].devices == 2
+    single = dqn.make_trainer(desk["env"], dataclasses.replace(ONLINE, devices=1), desk["train"], desk["val"])
+    assert single.devices == 1
+    one, one_metrics = jax.jit(jax.vmap(single.online, in_axes=(0, None, None)))(trained["state"], single.demo, single.val)
+    two, two_metrics = trained["online"](trained["state"])
+    assert len(two.env.data.qpos.sharding.device_set) == 2
+    assert int(one_metrics["episodes"][0]) == int(two_metrics["episodes"][0])
+    np.testing.assert_array_equal(np.asarray(one.buffer.experience["action"]), np.asarray(two.buffer.experience["action"]))
+    # XLA vectorises a per-device batch of 1 env differently from 2, so floats agree to rounding.
+    seen = lambda s: (s.env.data.qpos, s.env.obs, s.buffer.experience, s.params, s.iterations)  # noqa: E731
+    for a, b in zip(jax.tree_util.tree_leaves(seen(one)), jax.tree_util.tree_leaves(seen(two)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
 
 
 def test_checkpoint_refuses_other_scene_and_shape(desk, trained, tmp_path):

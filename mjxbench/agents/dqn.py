@@ -47,7 +47,7 @@ from mjxbench.envs.placements import training_keys
 from mjxbench.envs.rotations import quat_to_mat
 from mjxbench.policies import Policy, stateless
 from mjxbench.policies.artifact import Family, register_family
-from mjxbench.sharding import check_cpu_batch
+from mjxbench.sharding import check_cpu_batch, devices_for, replicate, split_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +78,9 @@ class DQNConfig:
     offline_updates: int = 2000
     online_iterations: int = 0  # each: one step of every env, then `updates_per_iteration` updates
     num_envs: int = 8
+    # The online envs are split over this many local devices (CPU cores or GPUs); None: the most
+    # that divide num_envs. Same numbers as one device, to float rounding (tests/test_agents.py).
+    devices: int | None = None
     updates_per_iteration: int = 1
     # Online defaults from a desk-scene comparison (8 demos, 300 iterations, 16 evaluation rollouts):
     # half the batch from demonstrations with epsilon 0.1 -> 0.01 kept 88% pickups, a quarter
@@ -97,6 +100,8 @@ class DQNConfig:
             raise ValueError(f"gamma={self.gamma} must be in (0, 1)")
         if not self.lr > 0:
             raise ValueError(f"lr={self.lr} must be > 0")
+        if self.devices is not None and self.devices < 1:
+            raise ValueError(f"devices={self.devices} must be >= 1 or None")
         for name in ("batch_size", "target_period", "chunk", "num_envs", "updates_per_iteration", "buffer_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
@@ -206,9 +211,14 @@ class Trainer(NamedTuple):
     net: QNetwork
     encoder: Encoder
     consts: Any
+    devices: int  # the online phase's envs are split over this many local devices
 
     def params(self, state: DQNState, epsilon: float = 0.0) -> QParams:
         return QParams(state.params, self.consts, jnp.asarray(epsilon, jnp.float32))
+
+    def place(self, tree):
+        """`tree` (state, demo, val) replicated over the online phase's devices: call before `online`."""
+        return replicate(tree, self.devices)
 
 
 def transitions(env, encoder: Encoder, consts, steps: DemoSteps, heads: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
@@ -346,14 +356,17 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         frac = jnp.clip(1.0 - iterations / max(config.eps_decay, 1), 0.0, 1.0)
         return config.eps_end + (config.eps_start - config.eps_end) * frac
 
+    n_devices = devices_for(config.num_envs, config.devices)
     if config.online_iterations:
-        check_cpu_batch(config.num_envs, 1, "DQNConfig.num_envs")
+        check_cpu_batch(config.num_envs, n_devices, "DQNConfig.num_envs")
+    reset_envs = split_batch(jax.vmap(env.reset), n_devices)
+    step_envs = split_batch(jax.vmap(env.step), n_devices)
 
     def online_iteration(state: DQNState, demo):
         key, k_obs, k_eps, k_rand, k_act, k_exec, k_reset, k_demo, k_replay = jax.random.split(state.key, 9)
         n_env = config.num_envs
         # Auto-reset at the start of an iteration: envs whose episode ended last time start anew.
-        fresh = jax.vmap(env.reset)(training_keys(jax.random.split(k_reset, n_env)))
+        fresh = reset_envs(training_keys(jax.random.split(k_reset, n_env)))
         ended = state.env.done > 0
         current = jax.tree_util.tree_map(
             lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)
@@ -369,7 +382,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         if noise.enabled:
             slip = jax.random.uniform(k_act, (n_env,)) < noise.action_prob
             executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
-        nxt = jax.vmap(env.step)(current, executed)
+        nxt = step_envs(current, executed)
         next_feats = jax.vmap(obs_features)(nxt.obs)
         next_head, next_inputs = jax.vmap(lambda f: encoder.encode(consts, f))(next_feats)
         items = {"inputs": inputs, "next_inputs": next_inputs, "action": action, "distance": nxt.metrics["distance"],
@@ -411,7 +424,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         return state, metrics
 
     return Trainer(init, offline_chunk, online_chunk, config.offline_updates // config.chunk,
-                   config.online_iterations // config.chunk, demo, val_data, net, encoder, consts)
+                   config.online_iterations // config.chunk, demo, val_data, net, encoder, consts, n_devices)
 
 
 def run_keys(config: DQNConfig, seeds) -> tuple[jax.Array, jax.Array]:
