@@ -1,6 +1,11 @@
 """Collect scripted-expert demonstrations into an episode store (resumable).
 
     python experiments/collect_demos.py --scene desk --n 100 --out data/desk100 [--image-size 64]
+    python experiments/collect_demos.py ... --source operator [--operator.delay 6 --operator.pause-prob 0.05]
+
+--source operator drives the expert through the teleoperation interface of --action-space
+(ee_delta: keyboard, joint_delta: sliders) with a simulated operator's reaction delay, overshoot,
+mistakes and pauses (mjxbench.demos.operator); its episodes record the executed actions.
 
 Interrupt it at any time: rerunning the same command continues after the last complete episode,
 and the store never holds a half-written episode that a reader would accept.
@@ -9,6 +14,7 @@ and the store never holds a half-written episode that a reader would accept.
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import tyro
 from tqdm import tqdm
@@ -17,6 +23,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.demos.collect import CollectConfig, Collector, scene_config
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.expert import ExpertConfig, make_expert
+from mjxbench.demos.operator import PRESETS, OperatorConfig, make_operator
 from mjxbench.envs import make
 
 
@@ -29,12 +36,24 @@ class Args:
     perturbation: str = "paper"
     collect: CollectConfig = CollectConfig()
     expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
+    source: Literal["expert", "operator"] = "expert"
+    operator: OperatorConfig = PRESETS["typical"]  # --source operator: its habits (default: the typical preset)
+
+
+def demo_source(args: Args, env):
+    """-> (policy, its params, what the store's config records about the source)."""
+    info = {"expert": dataclasses.asdict(args.expert)}  # an expert store's config as before operators existed
+    if args.source == "expert":
+        return make_expert(env, args.expert), None, info
+    info.update(source="operator", operator=dataclasses.asdict(args.operator))
+    return make_operator(env, args.expert), args.operator.params(), info
 
 
 def collect_to_store(args: Args) -> Path:
     env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)
-    collector = Collector(env, make_expert(env, args.expert), None, args.collect)
-    config = {**scene_config(env, args.collect), "expert": dataclasses.asdict(args.expert)}
+    policy, params, source = demo_source(args, env)
+    collector = Collector(env, policy, params, args.collect)
+    config = {**scene_config(env, args.collect), **source}
     with EpisodeWriter(args.out, args.scene, config) as writer:
         done = len(writer.completed)
         # Rollout indices are the episodes' seeds: continue after the last stored one.
