@@ -87,10 +87,15 @@ def main(args: Args) -> dict:
                 print(f"{scene:6s} {interface:8s} {name:8s} pickup {format_rate(cell['pickup'])}  "
                       f"align {format_rate(cell['align'])}  length {length['mean']}  ({seconds:.0f}s incl. compile)",
                       flush=True)
+                payload = write(args, cells, expert_cfg)  # after every cell: a killed run keeps what it measured
+    print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
+    return payload
+
+
+def write(args: Args, cells: list, expert_cfg) -> dict:
     payload = {"cells": cells, "expert": dataclasses.asdict(expert_cfg), **provenance(args)}
     path = write_result_json(args.out, payload)
     path.with_suffix(".md").write_text(markdown(cells))
-    print(f"wrote {path} and {path.with_suffix('.md')}")
     return payload
 
 

@@ -102,16 +102,28 @@ def test_bad_settings_name_the_value():
             op.OperatorConfig(**kwargs)
 
 
-def test_keyboard_motion_is_what_the_keyboard_interface_sends():
-    speed = 0.1
-    action = jnp.array([0.3, -0.06, 0.04, 0.0, -1.0, 0.051, 1.0])
-    keys = np.asarray(op.quantise_keys(action, jnp.float32(speed)))
+@pytest.mark.parametrize("motion, speed", [([0.3, -0.06, 0.26, 0.0, -1.0, 0.251], 0.5),  # far: full keys
+                                           ([0.03, -0.06, 0.02, 0.0, 0.2, 0.026], 0.05)])  # near: modifier held
+def test_keyboard_motion_is_what_the_keyboard_interface_sends(motion, speed):
+    cfg = op.OperatorConfig(speed=0.5, fine_speed=0.05)
+    keys = np.asarray(op.quantise_keys(jnp.asarray(motion), jnp.float32(cfg.speed), jnp.float32(cfg.fine_speed)))
+    assert np.count_nonzero(keys) == 4
     kb = KeyboardEEInterface(speed=speed)
     for name, binding in DEFAULT_KEYS.items():
         if binding != "suction" and np.sign(keys[binding[0]]) == binding[1]:
             kb.press(name)
     kb.press("space")
     np.testing.assert_allclose(np.concatenate([keys, [1.0]]), kb.action(), atol=1e-7)
+
+
+def test_pending_motion_is_what_was_pressed_in_the_last_delay_steps():
+    hands = op.hands_init(AXES, jnp.zeros(()))
+    params = op.OperatorConfig(delay=2).params()
+    for motion in ([1.0, 0, 0], [1.0, -1, 0], [0, 0, 1.0]):
+        _, _, hands = op.hands_step(params, hands, jnp.asarray([*motion, 0.0]), jnp.zeros(()), jnp.ones(()),
+                                    jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(op.pending(params, hands), [1.0, -1.0, 1.0])  # the last two, not the first
+    np.testing.assert_array_equal(op.pending(op.OperatorConfig().params(), hands), 0.0)
 
 
 @pytest.fixture(scope="module", params=["ee_delta", "joint_delta"])
@@ -136,7 +148,7 @@ def lockstep(request):
             # The operator hands its expert the first half of its key.
             a_expert, c_expert = expert.apply(None, state.obs, c_expert, jax.random.split(k)[0])
             if env.action_space == ctl.EE_DELTA:
-                quantised = jnp.concatenate([op.quantise_keys(a_expert, jnp.float32(0.1)), a_expert[6:]])
+                quantised = jnp.concatenate([op.quantise_keys(a_expert[:6], ideal.speed, ideal.fine_speed), a_expert[6:]])
             else:
                 quantised = a_expert
             return (env.step(state, a_ideal), (c_ideal, c_raw, c_expert)), (a_ideal, quantised, a_raw, a_expert)
@@ -153,7 +165,8 @@ def test_zero_setting_operator_is_the_interface_quantised_expert(lockstep):
     np.testing.assert_allclose(raw, expert, atol=1e-6)  # raw: no quantisation, the expert itself
     n = env.n_joints
     if env.action_space == ctl.EE_DELTA:
-        assert set(np.abs(ideal[..., :6]).ravel()) == {0.0, np.float32(0.1)}  # held keys at the interface's speed
+        cfg = op.OperatorConfig()  # held keys at the interface's speeds
+        assert set(np.abs(ideal[..., :6]).ravel()) == {0.0, np.float32(cfg.speed), np.float32(cfg.fine_speed)}
         assert (ideal[..., 6] > 0).any()  # the suction key was pressed
     else:
         moves = ideal[(ideal >= 1) & (ideal <= 2 * n)]

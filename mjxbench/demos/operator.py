@@ -7,11 +7,17 @@ each observation, and an operator turns that intention into key presses or slide
 human's delays and errors. Per control step:
 
 1. Intention through the interface. Keyboard (ee_delta): each of the 6 motion axes becomes a held
-   key, the nearest of -speed, 0, +speed (`KeyboardEEInterface`'s scaling); the suction key
+   key moving at the interface's speed (`KeyboardEEInterface`'s scaling), `speed` or, with the
+   precision modifier held when every axis is close to its goal, `fine_speed`; the suction key
    toggles the cup when the intended state differs from the commanded one. Sliders
    (joint_delta): the expert's action already is one slider's 0.1 rad step or a suction toggle.
 2. Reaction delay: what is executed at step t is the intention of step t - `delay` (before the
-   first intention arrives no key is held).
+   first intention arrives no key is held). The operator remembers what it pressed but has not
+   seen act yet, and takes it off the expert's intention (keyboard: the pending key motion off
+   the commanded motion where that is the pose error, i.e. unsaturated; sliders: the expert
+   plans from the slider positions already set).
+   Without that prediction a bang-bang key loop with a 200 ms delay limit-cycles around every
+   waypoint (measured on desk, keyboard: 0/8 aligned).
 3. Overshoot: when a held key is released or reversed, with probability `overshoot_prob` it
    stays held for `overshoot` more steps (a slider dragged past its target).
 4. Corrections: with probability `mistake_prob` per step a wrong key (random axis and sign) is
@@ -51,7 +57,8 @@ class OperatorConfig:
     pause_steps: int = 0  # length of a pause, control steps
     mistake_prob: float = 0.0  # chance per step of pressing a wrong key
     mistake_steps: int = 0  # how long a wrong key stays held
-    speed: float = 0.1  # keyboard: a held key moves this fraction of 0.05 m / 0.5 rad per step
+    speed: float = 0.5  # keyboard: a held key moves this fraction of 0.05 m / 0.5 rad per step
+    fine_speed: float = 0.05  # keyboard, precision modifier held: the fraction it moves then
     raw: bool = False  # keyboard: bypass the key quantisation (the expert's continuous command)
 
     def __post_init__(self):
@@ -66,6 +73,8 @@ class OperatorConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be a probability in [0, 1]")
         if not 0.0 < self.speed <= 1.0:
             raise ValueError(f"speed={self.speed} must be in (0, 1]: a fraction of the controller's full step")
+        if not 0.0 < self.fine_speed <= self.speed:
+            raise ValueError(f"fine_speed={self.fine_speed} must be in (0, speed={self.speed}]")
 
     def params(self) -> OperatorParams:
         f, i = jnp.float32, jnp.int32
@@ -74,6 +83,7 @@ class OperatorConfig:
             overshoot_prob=jnp.asarray(self.overshoot_prob, f), pause_prob=jnp.asarray(self.pause_prob, f),
             pause_steps=jnp.asarray(self.pause_steps, i), mistake_prob=jnp.asarray(self.mistake_prob, f),
             mistake_steps=jnp.asarray(self.mistake_steps, i), speed=jnp.asarray(self.speed, f),
+            fine_speed=jnp.asarray(self.fine_speed, f),
             raw=jnp.asarray(self.raw),
         )
 
@@ -98,6 +108,7 @@ class OperatorParams(NamedTuple):
     mistake_prob: jax.Array
     mistake_steps: jax.Array
     speed: jax.Array
+    fine_speed: jax.Array
     raw: jax.Array
 
 
@@ -175,9 +186,17 @@ class OperatorCarry(NamedTuple):
     q_cmd: jax.Array  # sliders: the servo targets the executed actions have commanded
 
 
-def quantise_keys(action: jax.Array, speed: jax.Array) -> jax.Array:
-    """ee_delta action -> the keyboard's motion: per axis the nearest of -speed, 0, +speed."""
-    return jnp.where(jnp.abs(action[:6]) >= speed / 2, jnp.sign(action[:6]) * speed, 0.0)
+def quantise_keys(motion: jax.Array, speed: jax.Array, fine_speed: jax.Array) -> jax.Array:
+    """ee_delta motion (6,) -> the keyboard's: per axis the nearest of -s, 0, +s, where s is
+    `fine_speed` (precision modifier) when every axis is nearer to fine_speed than to speed."""
+    level = jnp.where(jnp.max(jnp.abs(motion)) < (speed + fine_speed) / 2, fine_speed, speed)
+    return jnp.where(jnp.abs(motion) >= level / 2, jnp.sign(motion) * level, 0.0)
+
+
+def pending(params: OperatorParams, hands: Hands) -> jax.Array:
+    """(A,) motion pressed in the last `delay` steps whose effect the operator has not seen yet."""
+    recent = jnp.arange(MAX_DELAY + 1) < params.delay
+    return jnp.sum(jnp.where(recent[:, None], hands.queue[:, :-1], 0.0), axis=0)
 
 
 def make_operator(env, expert: ExpertConfig = ExpertConfig()) -> Policy:
@@ -196,10 +215,15 @@ def make_operator(env, expert: ExpertConfig = ExpertConfig()) -> Policy:
         q = obs["joints"][:n]
         return OperatorCarry(inner.init(None, obs, key), hands_init(axes, obs["suction"][0]), q)
 
-    def intention(params, obs, action):
+    # The expert's ee command is its pose error in action units until it saturates (translation at
+    # max_speed, rotation at 1); only there does the error it stands for drop by what is pending.
+    saturation = jnp.array([expert.max_speed] * 3 + [1.0] * 3)
+
+    def intention(params, obs, action, unseen):
         commanded = obs["suction"][0]
         if keyboard:
-            motion = jnp.where(params.raw, action[:6], quantise_keys(action, params.speed))
+            wanted = jnp.where(jnp.abs(action[:6]) < saturation - 1e-6, action[:6] - unseen, action[:6])
+            motion = jnp.where(params.raw, wanted, quantise_keys(wanted, params.speed, params.fine_speed))
             return jnp.concatenate([motion, (action[6] > 0).astype(jnp.float32)[None]])
         slider = jnp.clip(action - 1, 0, 2 * n - 1)
         moves = (action >= 1) & (action <= 2 * n)
@@ -222,11 +246,13 @@ def make_operator(env, expert: ExpertConfig = ExpertConfig()) -> Policy:
     def apply(params: OperatorParams, obs, carry: OperatorCarry, key):
         k_expert, k_hands = jax.random.split(key)
         expert_carry = carry.expert
-        if not keyboard:  # the expert plans its lattice moves from the targets actually commanded
-            expert_carry = expert_carry._replace(q_cmd=carry.q_cmd)
+        unseen = pending(params, carry.hands)
+        if not keyboard:  # the expert plans its lattice moves from the slider positions already set
+            sliders = carry.q_cmd + env.controller.joint_step * unseen
+            expert_carry = expert_carry._replace(q_cmd=jnp.clip(sliders, env.joint_limits[:, 0], env.joint_limits[:, 1]))
         wanted, expert_carry = inner.apply(None, obs, expert_carry, k_expert)
         mistake_size = params.speed if keyboard else 1.0
-        command, priority, hands = hands_step(params, carry.hands, intention(params, obs, wanted),
+        command, priority, hands = hands_step(params, carry.hands, intention(params, obs, wanted, unseen),
                                               obs["suction"][0], mistake_size, k_hands)
         action = execute(command, priority, obs)
         q_cmd = carry.q_cmd
