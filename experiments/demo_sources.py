@@ -23,8 +23,8 @@ import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import benchmark
-import collect_demos
-from mjxbench.agents.checkpoint import run_cli
+from mjxbench.commands import collect_demos
+from mjxbench.learn.loop import run_cli
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.operator import PRESETS, OperatorConfig
@@ -56,7 +56,7 @@ def matched_stores(args: Args) -> tuple[dict[str, pathlib.Path], list[int]]:
     pools = {}
     for source in SOURCES:
         pools[source] = Dataset(collect_demos.collect_to_store(collect_demos.Args(
-            scene=args.scene, n=args.pool, out=args.data / f"{source}_pool", action_space="joint_delta",
+            scene=args.scene, n_demos=args.pool, out=args.data / f"{source}_pool", action_space="joint_delta",
             collect=CollectConfig(require=None), source=source, operator=args.operator)))
     # A store may hold more than --pool episodes from an earlier, larger run: placements < pool only.
     reached = {s: {ep.seed: i for i, ep in enumerate(pools[s]) if ep.seed < args.pool and ep.success[args.match]}
@@ -81,7 +81,7 @@ def main(args: Args) -> list[dict]:
     stores, chosen = matched_stores(args)
     rows = []
     for source, store in stores.items():
-        bench = benchmark.Args(rollouts=args.rollouts, agents=args.agents, runs=args.runs / source,
+        bench = benchmark.Args(eval_rollouts=args.rollouts, agents=args.agents, runs=args.runs / source,
                                resume=args.resume)
         for agent, (train, run_args) in benchmark.stage1_runs(bench, store).items():
             result = benchmark.finished(run_args) if args.reuse else None

@@ -23,7 +23,7 @@ import tyro
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import numpy as np
 
-import collect_demos
+from mjxbench.commands import collect_demos
 from mjxbench.demos.operator import PRESETS, make_operator
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
@@ -42,15 +42,25 @@ class Args:
     seed: int = 0  # test placement stream
     max_steps: int | None = None  # defaults to the env's episode length (desk/ground: 300)
     perturbation: str = "paper"
+    habits: bool = False  # also each habit of every non-ideal preset alone ("typical:delay", ...)
     out: pathlib.Path = pathlib.Path("results/demo_sources/operator_rates.json")
 
 
-def settings(interface: str, presets) -> dict:
+HABITS = {"delay": ("delay",), "overshoot": ("overshoot", "overshoot_prob"), "pause": ("pause_prob", "pause_steps"),
+          "mistake": ("mistake_prob", "mistake_steps")}
+
+
+def settings(interface: str, presets, habits: bool = False) -> dict:
     unknown = set(presets) - set(PRESETS)
     if unknown:
         raise ValueError(f"--presets {sorted(unknown)} unknown; choose from {sorted(PRESETS)}")
     out = {"expert": dataclasses.replace(PRESETS["ideal"], raw=True)} if interface == "keyboard" else {}
-    return {**out, **{name: PRESETS[name] for name in presets}}
+    for name in presets:
+        if habits and name != "ideal":
+            out.update({f"{name}:{habit}": dataclasses.replace(PRESETS["ideal"], **{f: getattr(PRESETS[name], f) for f in fields})
+                        for habit, fields in HABITS.items()})
+        out[name] = PRESETS[name]
+    return out
 
 
 def length_summary(lengths: np.ndarray, aligned: np.ndarray) -> dict:
@@ -69,7 +79,7 @@ def main(args: Args) -> dict:
             env = make(scene, action_space=INTERFACES[interface], perturbation=args.perturbation)
             evaluator = Evaluator(env, make_operator(env, expert_cfg),
                                   EvalConfig(n_rollouts=args.rollouts, seed=args.seed, max_steps=args.max_steps))
-            for name, operator in settings(interface, args.presets).items():
+            for name, operator in settings(interface, args.presets, args.habits).items():
                 t0 = time.perf_counter()
                 result = evaluator.evaluate(operator.params())
                 seconds = time.perf_counter() - t0

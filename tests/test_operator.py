@@ -1,14 +1,12 @@
 """The simulated operator: each habit does what it says on constructed inputs; with none, it is the
 interface-quantised expert on the real desk scene; it drives the keyboard/slider interfaces' actions."""
 
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mjxbench.commands import collect_demos
 from mjxbench.demos import operator as op
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.dataset import Dataset
@@ -17,9 +15,6 @@ from mjxbench.demos.teleop import DEFAULT_KEYS, KeyboardEEInterface
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs import make
 from mjxbench.envs.placements import placement_keys
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import collect_demos  # noqa: E402
 
 AXES = 3
 
@@ -177,7 +172,7 @@ def test_operator_demos_record_the_executed_actions(tmp_path):
     """collect_demos --source operator: the store records the operator's settings, and replaying the
     operator on each stored observation with the collection's keys gives the stored actions."""
     cfg = CollectConfig(batch_size=2, max_steps=150, require=None)
-    args = collect_demos.Args(scene="desk", n=2, out=tmp_path / "op", action_space="joint_delta", collect=cfg,
+    args = collect_demos.Args(scene="desk", n_demos=2, out=tmp_path / "op", action_space="joint_delta", collect=cfg,
                               source="operator")
     collect_demos.collect_to_store(args)
     ds = Dataset(tmp_path / "op")

@@ -36,7 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjxbench.agents.networks import MLP, DemoSteps, Normalizer, obs_features
+from mjxbench.agents.networks import MLP
+from mjxbench.learn.demos import DemoSteps
+from mjxbench.learn.features import obs_features
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
@@ -46,26 +49,26 @@ from mjxbench.policies.artifact import Family, register_family
 
 @dataclasses.dataclass(frozen=True)
 class FitConfig:
-    lr: float = 1e-3
+    learning_rate: float = 1e-3
     batch_size: int = 256
     steps: int = 3000  # gradient steps
-    eval_every: int = 100  # steps per chunk; train/validation losses are recorded after each
+    steps_per_chunk: int = 100  # steps per chunk; train/validation losses are recorded after each
     weight_decay: float = 0.0  # AdamW decoupled decay; 0 is plain Adam (the paper's MLP overfits)
 
     def __post_init__(self):
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr} must be > 0")
-        for name in ("batch_size", "steps", "eval_every"):
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate={self.learning_rate} must be > 0")
+        for name in ("batch_size", "steps", "steps_per_chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.steps % self.eval_every:
-            raise ValueError(f"steps={self.steps} must be a multiple of eval_every={self.eval_every}")
+        if self.steps % self.steps_per_chunk:
+            raise ValueError(f"steps={self.steps} must be a multiple of steps_per_chunk={self.steps_per_chunk}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay={self.weight_decay} must be >= 0")
 
     @property
     def chunks(self) -> int:
-        return self.steps // self.eval_every
+        return self.steps // self.steps_per_chunk
 
 
 class FitState(NamedTuple):
@@ -86,11 +89,11 @@ class Fitter(NamedTuple):
 def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
     """Minibatch Adam(W) on `loss(params, batch) -> (scalar, aux dict)`; batches are dicts of arrays.
 
-    Each chunk takes `eval_every` steps on minibatches drawn with replacement from `train`, then
+    Each chunk takes `steps_per_chunk` steps on minibatches drawn with replacement from `train`, then
     evaluates `loss` on all of `train` and `val`: metrics {"train_loss", "val_loss",
     "train_<aux>", "val_<aux>"}.
     """
-    tx = optax.adamw(config.lr, weight_decay=config.weight_decay) if config.weight_decay else optax.adam(config.lr)
+    tx = optax.adamw(config.learning_rate, weight_decay=config.weight_decay) if config.weight_decay else optax.adam(config.learning_rate)
 
     def init(key):
         k_init, k_run = jax.random.split(key)
@@ -107,7 +110,7 @@ def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
         return FitState(optax.apply_updates(state.params, updates), opt_state, key, state.step + 1)
 
     def chunk(state: FitState, train, val):
-        state = jax.lax.fori_loop(0, config.eval_every, lambda _, s: sgd_step(s, train), state)
+        state = jax.lax.fori_loop(0, config.steps_per_chunk, lambda _, s: sgd_step(s, train), state)
         metrics = {}
         for name, data in (("train", train), ("val", val)):
             value, aux = loss(state.params, data)
@@ -189,22 +192,22 @@ def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> 
 
     def data(steps: DemoSteps) -> dict:
         return {
-            "x": jnp.asarray(obs_norm(steps.obs)),
+            "x": jnp.asarray(obs_norm.normalize(steps.obs)),
             "dq": jnp.asarray(steps.dq),
             "suction": jnp.asarray(steps.suction),
         }
 
     def loss(params, batch):
         out = model.apply(params, batch["x"])
-        mse = jnp.mean((out[:, :n] - dq_norm(batch["dq"])) ** 2)
+        mse = jnp.mean((out[:, :n] - dq_norm.normalize(batch["dq"])) ** 2)
         bce = optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"]).mean()
         aux = {
-            "joint_angle_error": jnp.mean(jnp.abs(dq_norm.inverse(out[:, :n]) - batch["dq"])),
+            "joint_angle_error": jnp.mean(jnp.abs(dq_norm.unnormalize(out[:, :n]) - batch["dq"])),
             "suction_accuracy": jnp.mean((out[:, n] > 0) == (batch["suction"] > 0.5)),
         }
         return mse + config.suction_weight * bce, aux
 
-    fitter = make_fit(model, loss, obs_norm(train.obs[0]), config.fit)
+    fitter = make_fit(model, loss, obs_norm.normalize(train.obs[0]), config.fit)
     return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
 
 
@@ -241,8 +244,8 @@ def bc_policy(env, model: MLP, deadband: float = 0.5) -> Policy:
     n = env.n_joints
 
     def predict(params: BCParams, obs):
-        out = model.apply(params.net, params.obs_norm(obs_features(obs)))
-        return params.dq_norm.inverse(out[:n]), out[n] > 0
+        out = model.apply(params.net, params.obs_norm.normalize(obs_features(obs)))
+        return params.dq_norm.unnormalize(out[:n]), out[n] > 0
 
     if env.action_space == ctl.EE_DELTA:
         def act(params: BCParams, obs, key):
@@ -282,7 +285,7 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
 # -- the artifact family ---------------------------------------------------------------------------
 def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.5) -> dict:
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`."""
-    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.mean.shape[0]), "n_joints": int(problem.n_joints),
+    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
             "action_space": action_space, "deadband": float(deadband)}
 
 
