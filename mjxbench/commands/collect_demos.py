@@ -6,6 +6,7 @@ Usage and what the command writes: experiments/collect_demos.py.
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 from tqdm import tqdm
 
@@ -13,6 +14,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.demos.collect import CollectConfig, Collector, scene_config
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.expert import ExpertConfig, make_expert
+from mjxbench.demos.operator import PRESETS, OperatorConfig, make_operator
 from mjxbench.envs import make
 
 @dataclasses.dataclass(frozen=True)
@@ -24,11 +26,23 @@ class Args:
     perturbation: str = "paper"
     collect: CollectConfig = CollectConfig()
     expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
+    source: Literal["expert", "operator"] = "expert"
+    operator: OperatorConfig = PRESETS["typical"]  # --source operator: its habits (default: the typical preset)
+
+
+def demo_source(args: Args, env):
+    """-> (policy, its params, what the store's config records about the source)."""
+    info = {"expert": dataclasses.asdict(args.expert)}  # an expert store's config as before operators existed
+    if args.source == "expert":
+        return make_expert(env, args.expert), None, info
+    info.update(source="operator", operator=dataclasses.asdict(args.operator))
+    return make_operator(env, args.expert), args.operator.params(), info
 
 def collect_to_store(args: Args) -> Path:
     env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)
-    collector = Collector(env, make_expert(env, args.expert), None, args.collect)
-    config = {**scene_config(env, args.collect), "expert": dataclasses.asdict(args.expert)}
+    policy, params, source = demo_source(args, env)
+    collector = Collector(env, policy, params, args.collect)
+    config = {**scene_config(env, args.collect), **source}
     with EpisodeWriter(args.out, args.scene, config) as writer:
         done = len(writer.completed)
         # Rollout indices are the episodes' seeds: continue after the last stored one.
