@@ -4,6 +4,7 @@
     python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage 1 --checkpoints checkpoints/  # also rebuild the shipped policies
+    python experiments/benchmark.py --stage 3 | sweep | robustness      # see experiments/bench_stages.py
 
 Stage 1 (Table 1 as the paper ran it): --demos scripted-expert demonstrations of the desk scene
 driven in joint_delta (the demonstration placement stream), then on the SAME demonstrations the
@@ -34,6 +35,7 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import bench_stages
 import collect_demos
 import evaluate
 import finetune_flow_head
@@ -42,6 +44,8 @@ import train_mlp
 from mjxbench.agents.checkpoint import run_cli
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
+from mjxbench.bench.robustness import RobustnessConfig
+from mjxbench.bench.sweep import SweepConfig
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
 from mjxbench.eval.stats import wilson_interval
@@ -54,7 +58,7 @@ VARIANTS = ("pi0", "pi05", "openvla")
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    stage: Literal["1", "2", "all"] = "all"
+    stage: Literal["1", "2", "sweep", "robustness", "3", "all"] = "all"  # all: in this order
     quick: bool = False  # CI size: every stage end to end in minutes; the numbers are no result
     out: pathlib.Path = pathlib.Path("results")
     runs: pathlib.Path = pathlib.Path("runs/benchmark")  # trainer run directories (checkpoints, curves)
@@ -70,6 +74,12 @@ class Args:
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl")  # Stage I rows
     resume: bool = False  # continue killed trainer runs
     reuse: bool = False  # Stage I: keep a run whose <runs>/<row>/result.json has the same config
+    sweep: SweepConfig = SweepConfig()  # --stage sweep: counts x seeds, one program per learner
+    robustness: RobustnessConfig = RobustnessConfig()  # --stage robustness: magnitudes, placements
+    policies: pathlib.Path = pathlib.Path("checkpoints")  # shipped policies robustness (and Stage III) evaluate
+    robust_families: tuple[str, ...] = bench_stages.RL_FAMILIES  # of --policies; the VLA ones render cameras
+    # The DQN of the noise-injection ablation (trained twice, --dqn.noise.enabled off and on): Stage I's.
+    ablation: DQNConfig = train_dqn.Args().dqn
 
 
 def quick(args: Args) -> Args:
@@ -79,8 +89,17 @@ def quick(args: Args) -> Args:
     defaults = Args()
     where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
              if getattr(args, name) == getattr(defaults, name)}
-    return dataclasses.replace(args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2,
-                               scenes=("desk",))
+    tiny = FitConfig(steps=100, eval_every=100)
+    return dataclasses.replace(
+        args, **where, demos=8, demos_desk=4, demos_ground=4, rollouts=4, check_rollouts=2, scenes=("desk",),
+        sweep=dataclasses.replace(args.sweep, counts=(4, 8), seeds=2, rollouts=4, bootstrap=200,
+                                  bc=dataclasses.replace(args.sweep.bc, fit=tiny),
+                                  dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, chunk=100)),
+        robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), rollouts=4),
+        robust_families=("mlp",), ablation=QUICK_DQN)
+
+
+QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4)
 
 
 def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
@@ -94,7 +113,7 @@ def stage1_runs(args: Args, demos: pathlib.Path) -> dict[str, tuple]:
     dqn = train_dqn.Args(**common, agent="dqn", out=args.runs / "dqn")
     if args.quick:
         mlp = dataclasses.replace(mlp, bc=dataclasses.replace(mlp.bc, fit=FitConfig(steps=200, eval_every=100)))
-        dqn = dataclasses.replace(dqn, dqn=DQNConfig(offline_updates=100, online_iterations=20, chunk=10, num_envs=4))
+        dqn = dataclasses.replace(dqn, dqn=QUICK_DQN)
     runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
             "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / "hrl"))}
     unknown = set(args.agents) - set(runs)
@@ -221,6 +240,12 @@ def main(args: Args) -> list[pathlib.Path]:
         written += stage1(args)
     if args.stage in ("2", "all"):
         written += stage2(args)
+    if args.stage in ("sweep", "all"):
+        written += bench_stages.sweep_stage(args)
+    if args.stage in ("robustness", "all"):
+        written += bench_stages.robustness_stage(args)
+    if args.stage in ("3", "all"):
+        written += bench_stages.stage3(args)
     report.regenerate_readme(args.out)
     print(f"benchmark stage {args.stage}{' (quick)' if args.quick else ''}: {len(written)} result files in "
           f"{args.out}, tables in {args.out / report.README}, {time.perf_counter() - t0:.0f}s")

@@ -310,12 +310,14 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         return state._replace(params=params, target_params=target, opt_state=opt_state, updates=n), aux
 
     def demo_batch(key, data, rows):
-        idx = jax.random.randint(key, (rows,), 0, data["action"].shape[0])
-        return {k: v[idx] for k, v in data.items() if k != "dq"}
+        # Masked data (mjxbench.bench.sweep) draws only from its setting's first data["rows"] rows.
+        n = data["rows"] if "rows" in data else data["action"].shape[0]
+        idx = jax.random.randint(key, (rows,), 0, n)
+        return {k: v[idx] for k, v in data.items() if k not in ("dq", "rows")}
 
     def evaluate(state: DQNState, data, prefix, limit=4096):
         rows = data["action"].shape[0]
-        data = {k: v[np.linspace(0, rows - 1, min(rows, limit)).astype(int)] for k, v in data.items()}
+        data = {k: v[np.linspace(0, rows - 1, min(rows, limit)).astype(int)] for k, v in data.items() if k != "rows"}
         # The recorded TD loss is the Bellman residual of the current network (it bootstraps from
         # itself): against the target network it would jump at every copy, and train and
         # validation curves could not be compared across a copy.

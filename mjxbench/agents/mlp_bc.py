@@ -76,11 +76,14 @@ class FitState(NamedTuple):
 
 
 class Fitter(NamedTuple):
-    """init(key) -> FitState; chunk(state, train, val) -> (state, metrics). Pure; vmap over seeds."""
+    """init(key) -> FitState; chunk(state, train, val) -> (state, metrics); step(state, train, rows)
+    -> state, one update on a minibatch of the first `rows` rows of `train` (None: all; masked data
+    whose other rows belong to another setting, as in mjxbench.bench.sweep). Pure; vmap over seeds."""
 
     init: Callable
     chunk: Callable
     chunks: int  # chunks in a full run
+    step: Callable
 
 
 def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
@@ -97,9 +100,9 @@ def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
         params = model.init(k_init, jnp.asarray(example_x)[None])
         return FitState(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
 
-    def sgd_step(state: FitState, train):
+    def sgd_step(state: FitState, train, rows=None):
         key, k_batch = jax.random.split(state.key)
-        n = jax.tree_util.tree_leaves(train)[0].shape[0]
+        n = jax.tree_util.tree_leaves(train)[0].shape[0] if rows is None else rows
         idx = jax.random.randint(k_batch, (config.batch_size,), 0, n)
         batch = jax.tree_util.tree_map(lambda a: a[idx], train)
         grads = jax.grad(lambda p: loss(p, batch)[0])(state.params)
@@ -115,7 +118,7 @@ def make_fit(model, loss: Callable, example_x, config: FitConfig) -> Fitter:
             metrics.update({f"{name}_{k}": v for k, v in aux.items()})
         return state, metrics
 
-    return Fitter(init, chunk, config.chunks)
+    return Fitter(init, chunk, config.chunks, sgd_step)
 
 
 def overfit_signal(train_loss, val_loss, tolerance: float = 0.05) -> dict:
@@ -194,6 +197,13 @@ def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> 
             "suction": jnp.asarray(steps.suction),
         }
 
+    fitter = make_fit(model, bc_loss(model, n, dq_norm, config.suction_weight), obs_norm(train.obs[0]), config.fit)
+    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
+
+
+def bc_loss(model: MLP, n: int, dq_norm: Normalizer, suction_weight: float) -> Callable:
+    """loss(params, batch {"x": standardised obs, "dq", "suction"}) -> (MSE + weighted BCE, aux)."""
+
     def loss(params, batch):
         out = model.apply(params, batch["x"])
         mse = jnp.mean((out[:, :n] - dq_norm(batch["dq"])) ** 2)
@@ -202,10 +212,9 @@ def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> 
             "joint_angle_error": jnp.mean(jnp.abs(dq_norm.inverse(out[:, :n]) - batch["dq"])),
             "suction_accuracy": jnp.mean((out[:, n] > 0) == (batch["suction"] > 0.5)),
         }
-        return mse + config.suction_weight * bce, aux
+        return mse + suction_weight * bce, aux
 
-    fitter = make_fit(model, loss, obs_norm(train.obs[0]), config.fit)
-    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
+    return loss
 
 
 def joint_motion_action(env, q, dq, suction_on) -> jax.Array:

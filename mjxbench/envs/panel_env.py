@@ -138,19 +138,31 @@ class PanelEnv(brax_base.Env):
         return self.task.ctrl_dt
 
     # -- reset ------------------------------------------------------------------------------------
-    def reset(self, rng: jax.Array) -> State:
+    def reset(self, rng: jax.Array, magnitude=None) -> State:
+        """`magnitude` scales every half-range of the perturbation (None: as configured, 0: the
+        fixed placement); it may be traced, so one compiled program sweeps it
+        (mjxbench.bench.robustness). The same key gives the same unit draws at every magnitude.
+        Friction and mass scales are clipped to stay positive beyond magnitude 1. None leaves the
+        program exactly as without the argument (same numbers, same compilation-cache entries)."""
         p = self.perturbation
         k_piece, k_target, k_model, k_next = jax.random.split(rng, 4)
-        u = jax.random.uniform(k_piece, (3,), minval=-1.0, maxval=1.0)
+
+        def draw(key, n):
+            unit = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0)
+            return unit if magnitude is None else magnitude * unit
+
+        u = draw(k_piece, 3)
         pos0, quat0 = self._piece_start
         piece_pos = pos0 + jnp.array([u[0] * p.piece_xy[0], u[1] * p.piece_xy[1], 0.0])
         piece_quat = quat_mul(yaw_quat(u[2] * p.piece_yaw), quat0)
-        v = jax.random.uniform(k_target, (3,), minval=-1.0, maxval=1.0)
+        v = draw(k_target, 3)
         mocap_pos0, mocap_quat0 = self._target_mocap0
         mocap_pos = mocap_pos0 + jnp.array([v[0] * p.target_xy[0], v[1] * p.target_xy[1], 0.0])
         mocap_quat = quat_mul(yaw_quat(v[2] * p.target_yaw), mocap_quat0)
-        w = jax.random.uniform(k_model, (2,), minval=-1.0, maxval=1.0)
+        w = draw(k_model, 2)
         model_scale = jnp.array([1.0 + w[0] * p.friction_scale, 1.0 + w[1] * p.mass_scale])
+        if magnitude is not None:
+            model_scale = jnp.maximum(model_scale, 0.05)
 
         d = self._data0
         qpos = d.qpos.at[self._piece_qpos : self._piece_qpos + 3].set(piece_pos)

@@ -306,6 +306,10 @@ BEGIN = "<!-- begin generated tables: python -m mjxbench.eval.report results/ (d
 END = "<!-- end generated tables -->"
 
 
+EXTRA_SECTIONS = (("Sample efficiency (desk)", "sweep/*.md"), ("Robustness", "robustness/robustness.md"),
+                  ("Stage III: best RL vs best VLA", "stage3/comparison.md"))
+
+
 def directory_tables(root: str | os.PathLike) -> str:
     """The markdown tables of a results directory: Table 1 from table1/*.json, Table 2 from table2/*.json."""
     root = pathlib.Path(root)
@@ -318,6 +322,10 @@ def directory_tables(root: str | os.PathLike) -> str:
         measured = table(results[k]) if results[k] else f"(no results in {root.name}/table{k}/ yet)"
         lines = [TABLE1_HEADER if k == 1 else TABLE2_HEADER, "|---|---|---|---|---|", *paper]
         parts += [f"## {title}", "Measured:", measured, "The paper:", "\n".join(lines)]
+    for title, pattern in EXTRA_SECTIONS:  # written by experiments/bench_stages.py, beside their JSON and figure
+        for md in sorted(root.glob(pattern)):
+            figure = md.with_suffix(".png").relative_to(root).as_posix()
+            parts += [f"## {title}", md.read_text(encoding="utf-8").strip(), f"![{title}]({figure})"]
     sources = [f"- `{pathlib.Path(r.path).relative_to(root).as_posix()}`: git {r.data.get('git_rev', 'not recorded')}, "
                f"stream {json.dumps(r.data.get('stream'))}" for r in everything]
     parts += ["## Sources", "\n".join(sources) or "(none yet)"]

@@ -1,0 +1,115 @@
+"""The benchmark's stages beyond Tables 1 and 2, called by experiments/benchmark.py:
+
+    --stage sweep       sample efficiency: success vs 10, 20, ..., 200 demonstrations per learner
+                        (mjxbench.bench.sweep), -> <out>/sweep/desk.{json,md,png}
+    --stage robustness  success vs perturbation magnitude of the shipped policies in --policies, and
+                        the DQN noise-injection ablation (trained here, on vs off), -> <out>/robustness/
+    --stage 3           best RL vs best VLA per scene from <out>'s result files (mjxbench.bench.compare),
+                        -> <out>/stage3/comparison.{json,md,png}
+
+Each JSON carries the config, git revision, versions, machine load and wall / CPU seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import collect_demos
+import train_dqn
+from mjxbench.agents.dqn import NoiseConfig
+from mjxbench.agents.networks import load_demos
+from mjxbench.bench import compare, robustness, sweep
+from mjxbench.envs import make
+from mjxbench.policies import artifact
+from mjxbench.provenance import provenance, write_result_json
+
+RL_FAMILIES = ("mlp", "dqn", "hrl")
+
+
+def machine() -> dict:
+    """The load the timings were taken under (other processes share the cores)."""
+    return {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
+
+
+def desk_demos(args, n: int) -> pathlib.Path:
+    """The Stage I demonstration store with at least n demonstrations (desk, joint_delta), collected if missing."""
+    return collect_demos.collect_to_store(collect_demos.Args(
+        scene="desk", n=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
+
+
+def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:
+    json_path = write_result_json(out / f"{stem}.json", payload)
+    (out / f"{stem}.md").write_text(markdown + "\n")
+    fig.savefig(out / f"{stem}.png", dpi=110)
+    return [json_path, out / f"{stem}.md", out / f"{stem}.png"]
+
+
+def sweep_stage(args) -> list[pathlib.Path]:
+    config = args.sweep
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = max(config.counts)
+    env = make("desk", action_space="joint_delta", perturbation="paper", episode_steps=config.episode_steps)
+    episodes, demos = load_demos(env, desk_demos(args, n), n)
+    learners = sweep.run(env, episodes, config)
+    payload = {"scene": "desk", "demos": demos, "learners": learners, "machine": machine(),
+               "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+               "benchmark": {"command": artifact.default_command(), "quick": args.quick},
+               **provenance(config)}
+    title = (f"Fewest demonstrations reaching each threshold (desk; {config.seeds} seeds x {config.rollouts} test "
+             f"placements per count, counts {config.counts[0]}..{config.counts[-1]}; [95% bootstrap interval])")
+    return write(args.out / "sweep", "desk", payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
+
+
+def ablation_runs(args) -> dict[str, train_dqn.Args]:
+    """The DQN trained on Stage I's demonstrations with noise injection off and on (all else equal)."""
+    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args, args.demos), eval_rollouts=args.rollouts,
+                          resume=args.resume, tensorboard=False, dqn=args.ablation)
+    return {f"desk_dqn_noise_{state}": dataclasses.replace(
+        base, out=args.runs / f"dqn_noise_{state}",
+        dqn=dataclasses.replace(args.ablation, noise=NoiseConfig(enabled=state == "on"))) for state in ("off", "on")}
+
+
+def robustness_stage(args) -> list[pathlib.Path]:
+    config, out = args.robustness, args.out / "robustness"
+    t0, c0 = time.perf_counter(), time.process_time()
+    policies = {d.name: d for d in sorted(args.policies.iterdir())
+                if (d / "artifact.json").is_file() and artifact.read_spec(d).family in args.robust_families}
+    ablation, steps = {}, {}
+    for name, run_args in ablation_runs(args).items():
+        result = train_dqn.main(run_args)
+        policies[name], steps[name] = run_args.out / artifact.ARTIFACT_DIR, run_args.episode_steps
+        ablation[name] = {s: result[s] for s in ("pickup", "place", "align")} | {"train_seconds": result["train_seconds"]}
+    if not policies:
+        raise FileNotFoundError(f"no policy artifacts of families {args.robust_families} in {args.policies}")
+    curves, written = {}, []
+    for name, path in policies.items():
+        curves[name] = robustness.curve(path, config, max_steps=steps.get(name))
+        payload = {**curves[name], "machine": machine(), **provenance(config)}
+        if name in ablation:
+            payload["ablation"] = {"noise": name.rsplit("_", 1)[1], "training": ablation[name],
+                                   "dqn": dataclasses.asdict(args.ablation)}
+        written.append(write_result_json(out / f"{name}.json", payload))
+    summary = {"policies": sorted(curves), "ablation": ablation, "machine": machine(),
+               "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+               "benchmark": {"command": artifact.default_command(), "quick": args.quick}, **provenance(config)}
+    title = (f"Success vs perturbation magnitude ({config.rollouts} test placements per magnitude; 1x = the "
+             f"'{config.perturbation}' range the policies were trained on)")
+    return written + write(out, "robustness", summary, title + "\n\n" + robustness.table(curves), robustness.figure(curves))
+
+
+def stage3(args) -> list[pathlib.Path]:
+    t0, c0 = time.perf_counter(), time.process_time()
+    comparison = compare.compare(args.out, args.checkpoints or args.policies)
+    payload = {**comparison, "machine": machine(), "wall_seconds": time.perf_counter() - t0,
+               "cpu_seconds": time.process_time() - c0,
+               "benchmark": {"command": artifact.default_command(), "quick": args.quick},
+               **provenance({"out": str(args.out), "checkpoints": str(args.checkpoints or args.policies)})}
+    title = (f"Best RL vs best VLA per scene ({comparison['rule']}; latency measured on this machine, load "
+             f"{json.dumps(payload['machine']['loadavg'])})")
+    return write(args.out / "stage3", "comparison", payload, title + "\n\n" + compare.table(comparison),
+                 compare.figure(comparison))

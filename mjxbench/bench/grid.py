@@ -1,0 +1,63 @@
+"""Rollout outcomes over a grid of settings x test placements, as one compiled program.
+
+A setting is whatever a rollout takes as data: a learner's parameters (one per demonstration
+count and training seed), a perturbation magnitude, both. `grid_outcomes(rollout, settings, n)`
+vmaps `rollout(setting, key)` over the settings and the first `n` placements of the test stream,
+splits the settings axis across the local devices, and runs the grid in equal chunks of settings
+(XLA:CPU hangs on MJX batches above MAX_CPU_BATCH_PER_DEVICE per device), so a whole grid costs
+one compile whatever its size. Every setting sees the same placements: differences between
+settings are not placement luck.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from mjxbench.envs.placements import placement_keys
+from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding
+
+GPU_BATCH = 4096  # rollouts per program run off CPU (memory, not a hang)
+
+
+def leading(tree) -> int:
+    sizes = {np.shape(x)[0] for x in jax.tree_util.tree_leaves(tree)}
+    if len(sizes) != 1:
+        raise ValueError(f"settings must share one leading axis (one entry per setting); got leading sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def grid_outcomes(rollout: Callable, settings, n_rollouts: int, seed: int = 0, purpose: str = "test",
+                  timing: dict | None = None) -> dict[str, np.ndarray]:
+    """{outcome: (settings, n_rollouts) array} of rollout(setting, key) on placements 0..n_rollouts-1.
+
+    `timing`, if given, receives "first_run_seconds" (compile + first chunk), "seconds", "chunks".
+    """
+    n = leading(settings)
+    n_dev = jax.local_device_count()
+    cap = MAX_CPU_BATCH_PER_DEVICE if jax.default_backend() == "cpu" else GPU_BATCH
+    if n_rollouts < 1 or n_rollouts > cap:
+        raise ValueError(f"n_rollouts={n_rollouts} must be in [1, {cap}] (rollouts of one setting share a device)")
+    per_device = max(1, min(cap // n_rollouts, -(-n // n_dev)))
+    per_run = per_device * n_dev
+    chunks = -(-n // per_run)
+    # Pad with copies of the last setting so every chunk has the compiled shape; dropped below.
+    pad = np.minimum(np.arange(chunks * per_run), n - 1)
+    padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[pad], settings)
+    keys = placement_keys(purpose, seed, np.arange(n_rollouts))
+    sharding = batch_sharding(n_dev)
+    grid = jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None))
+    run = jax.jit(grid, in_shardings=(sharding, NamedSharding(sharding.mesh, PartitionSpec())), out_shardings=sharding)
+    parts, t0 = [], time.perf_counter()
+    for c in range(chunks):
+        chunk = jax.tree_util.tree_map(lambda x, c=c: x[c * per_run:(c + 1) * per_run], padded)
+        parts.append(jax.device_get(run(chunk, keys)))
+        if c == 0 and timing is not None:
+            timing["first_run_seconds"] = time.perf_counter() - t0
+    if timing is not None:
+        timing.update(seconds=time.perf_counter() - t0, chunks=chunks, settings_per_run=per_run)
+    return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}

@@ -1,0 +1,123 @@
+"""Robustness: success vs perturbation magnitude, from the fixed placement to twice the training range.
+
+The magnitude m scales every half-range of the scene's perturbation (PanelEnv.reset's
+`magnitude`: m = 1 is what the policies were trained and tested on, the paper's slight panel
+perturbation), and it is data: one compiled program evaluates a policy at every magnitude on the
+same test placements (the same unit draws scaled by m), so the curve's steps are the magnitude's
+effect, not placement luck.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from mjxbench.bench.grid import grid_outcomes
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import STAGES, make_rollout
+from mjxbench.eval.stats import rate_with_ci
+from mjxbench.policies import artifact
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustnessConfig:
+    magnitudes: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # x the training range
+    rollouts: int = 20  # test placements per magnitude
+    seed: int = 0  # of the test placement stream
+    perturbation: str = "paper"  # the range m = 1 means
+
+    def __post_init__(self):
+        if not self.magnitudes or any(not 0 <= m <= 10 for m in self.magnitudes):
+            raise ValueError(f"magnitudes={self.magnitudes} must be a non-empty tuple of scales in [0, 10] (1: the training range)")
+        if self.rollouts < 1:
+            raise ValueError(f"rollouts={self.rollouts} must be >= 1")
+
+
+class Scaled:
+    """`env` whose resets draw perturbations at `magnitude` x its ranges (a traced value is fine)."""
+
+    def __init__(self, env, magnitude):
+        self._env, self._magnitude = env, magnitude
+
+    def reset(self, rng):
+        return self._env.reset(rng, self._magnitude)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def episode_steps(path: pathlib.Path, env) -> int:
+    """The episode length the policy was checked with (its expected.json), else the env's."""
+    expected = pathlib.Path(path) / "expected.json"
+    if expected.is_file():
+        return int(json.loads(expected.read_text())["max_steps"])
+    return int(env.episode_steps)
+
+
+def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | None = None) -> dict:
+    """Success of the artifact at `path` at every magnitude: {"magnitudes", stage: [rate blocks]}."""
+    path = pathlib.Path(path)
+    spec = artifact.read_spec(path)
+    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation)
+    env = artifact.env_for(path, base)
+    policy, params = artifact.load(path, env)
+    steps = int(max_steps or episode_steps(path, base))
+
+    def rollout(magnitude, key):
+        # Built at trace time around the traced magnitude; the policy's own env is the unscaled one.
+        return make_rollout(artifact.env_for(path, Scaled(base, magnitude)), policy, steps, chunk_steps=25)(params, key)
+
+    timing: dict = {}
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = grid_outcomes(rollout, np.asarray(config.magnitudes, np.float32), config.rollouts, seed=config.seed,
+                        timing=timing)
+    timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
+    return {
+        "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
+        "magnitudes": list(config.magnitudes), "rollouts": config.rollouts,
+        **{stage: [rate_with_ci(np.asarray(row, bool)) for row in out[stage]] for stage in STAGES},
+        "peak_force": [float(np.mean(row)) for row in out["peak_force"]],
+        "timing": timing,
+    }
+
+
+def score(result: dict, at: float = 2.0) -> dict | None:
+    """The pickup block of a curve at magnitude `at` (Stage III's robustness column), if measured."""
+    mags = [float(m) for m in result["magnitudes"]]
+    return result["pickup"][mags.index(at)] if at in mags else None
+
+
+def figure(curves: dict[str, dict]) -> Figure:
+    """Success vs perturbation magnitude per stage, one line per policy, 95% Wilson bands."""
+    fig = Figure(figsize=(12, 3.4))
+    axes = fig.subplots(1, len(STAGES), sharey=True)
+    for ax, stage in zip(axes, STAGES, strict=True):
+        for name, result in curves.items():
+            mags = result["magnitudes"]
+            rate = np.array([b["rate"] for b in result[stage]])
+            lo, hi = np.array([b["ci"] for b in result[stage]]).T
+            line = ax.plot(mags, 100 * rate, marker="o", ms=3, label=name)[0]
+            ax.fill_between(mags, 100 * lo, 100 * hi, color=line.get_color(), alpha=0.15)
+        ax.axvline(1.0, color="grey", lw=0.6, ls=":")
+        ax.set_title(stage)
+        ax.set_xlabel("perturbation magnitude (x training range)")
+    axes[0].set_ylabel("success on test placements (%)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def table(curves: dict[str, dict]) -> str:
+    """Markdown: pickup / place per policy at each magnitude."""
+    mags = next(iter(curves.values()))["magnitudes"] if curves else []
+    lines = ["| Policy | " + " | ".join(f"{m:g}x" for m in mags) + " |", "|---|" + "---|" * len(mags)]
+    for name, result in curves.items():
+        cells = [f"{100 * p['rate']:.0f} / {100 * q['rate']:.0f}" for p, q in zip(result["pickup"], result["place"], strict=True)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n(pickup % / place %; intervals in the JSON)"
+

@@ -1,0 +1,159 @@
+"""experiments/benchmark.py --stage all --quick end to end (one run shared by the module), and the
+sample-efficiency sweep's pieces on constructed data: the masked sampler, the minimum count."""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+import benchmark  # noqa: E402
+
+from mjxbench.agents.mlp_bc import FitConfig, make_fit  # noqa: E402
+from mjxbench.agents.networks import MLP  # noqa: E402
+from mjxbench.bench import compare, sweep  # noqa: E402
+
+STAGES = ("pickup", "place", "align")
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """The quick run's Args and files. .ci/run runs it once before pytest (MJXBENCH_QUICK_ROOT names
+    its --out/--runs/--data parent) so that notebooks/results.ipynb reads the same files."""
+    given = os.environ.get("MJXBENCH_QUICK_ROOT")
+    root = Path(given) if given else tmp_path_factory.mktemp("bench")
+    args = benchmark.Args(stage="all", quick=True, out=root / "results", runs=root / "runs", data=root / "data")
+    if not given:
+        benchmark.main(args)
+    args = benchmark.quick(args)
+    return args, [p for p in args.out.rglob("*") if p.is_file()]
+
+
+def _json(path):
+    return json.loads(Path(path).read_text())
+
+
+def _png(path):
+    data = Path(path).read_bytes()
+    assert data[:8] == PNG and len(data) > 5000, f"{path} is not a drawn PNG"
+
+
+def _provenance(result, quick=True):
+    assert {"config", "git_rev", "versions", "created"} <= set(result)
+    assert {"jax", "mujoco", "mujoco-mjx"} <= set(result["versions"])
+    assert result["benchmark"]["quick"] is quick
+
+
+def test_quick_writes_every_stage(quick):
+    args, written = quick
+    out = args.out
+    names = {p.relative_to(out).as_posix() for p in written}
+    expected = ({f"table1/desk_{a}.json" for a in args.agents} | {f"table2/desk_{v}.json" for v in args.variants}
+                | {"sweep/desk.json", "sweep/desk.md", "sweep/desk.png", "robustness/robustness.json",
+                   "robustness/robustness.png", "stage3/comparison.json", "stage3/comparison.md", "stage3/comparison.png"})
+    assert expected <= names
+    assert all(p.is_file() for p in written)
+    for p in written:
+        if p.suffix == ".png":
+            _png(p)
+    readme = (out / "README.md").read_text()
+    for title in ("Table 1", "Table 2", "Sample efficiency", "Robustness", "Stage III"):
+        assert f"## {title}" in readme
+
+
+def test_quick_tables_1_and_2_are_results_of_the_quick_protocol(quick):
+    args, _ = quick
+    for table, names in (("table1", args.agents), ("table2", args.variants)):
+        for name in names:
+            result = _json(args.out / table / f"desk_{name}.json")
+            _provenance(result)
+            for stage in STAGES:
+                block = result[stage]
+                assert block["n"] % args.rollouts == 0 and 0 <= block["ci"][0] <= block["rate"] <= block["ci"][1] <= 1
+            assert result["scene"] == "desk"
+
+
+def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
+    args, _ = quick
+    result = _json(args.out / "sweep" / "desk.json")
+    _provenance(result)
+    cfg = args.sweep
+    assert result["config"]["counts"] == list(cfg.counts) and result["demos"]["count"] == max(cfg.counts)
+    assert set(result["learners"]) == set(cfg.learners)
+    for learner in result["learners"].values():
+        assert [row["n_demos"] for row in learner["curve"]] == list(cfg.counts)
+        for row, outcomes in zip(learner["curve"], learner["per_rollout"]["pickup"], strict=True):
+            assert np.shape(outcomes) == (cfg.seeds, cfg.rollouts)
+            assert row["pickup"]["n"] == cfg.seeds * cfg.rollouts
+            assert row["pickup"]["successes"] == int(np.sum(outcomes))
+            assert row["pickup"]["per_seed"] == pytest.approx(np.mean(outcomes, 1).tolist())
+        assert set(learner["min_demos"]) == {"pickup_80", "pickup_100", "place_80"}
+        assert learner["timing"]["train_cpu_seconds"] > 0
+    assert "| MLP |" in (args.out / "sweep" / "desk.md").read_text()
+
+
+def test_quick_robustness_covers_the_magnitudes_and_the_noise_ablation(quick):
+    args, _ = quick
+    summary = _json(args.out / "robustness" / "robustness.json")
+    assert set(summary["ablation"]) == {"desk_dqn_noise_off", "desk_dqn_noise_on"}
+    for name in summary["policies"]:
+        curve = _json(args.out / "robustness" / f"{name}.json")
+        assert curve["magnitudes"] == list(args.robustness.magnitudes)
+        assert [b["n"] for b in curve["pickup"]] == [args.robustness.rollouts] * len(curve["magnitudes"])
+    on = _json(args.out / "robustness" / "desk_dqn_noise_on.json")
+    assert on["ablation"]["noise"] == "on" and on["config"]["rollouts"] == args.robustness.rollouts
+    assert "desk_mlp" in summary["policies"]  # a shipped policy from checkpoints/
+
+
+def test_quick_stage3_picks_the_best_of_each_family_and_measures_its_costs(quick):
+    args, _ = quick
+    result = _json(args.out / "stage3" / "comparison.json")
+    desk = result["scenes"]["desk"]
+    rows = compare.load_rows(args.out)
+    for family in ("RL", "VLA"):
+        entry = desk[family]
+        best = max((r for r in rows if r["family"] == family), key=compare.score)
+        assert entry["name"] == best["name"]
+        with np.load(Path(entry["artifact"]) / "params.npz") as params:
+            assert entry["parameters"] == sum(params[k].size for k in params.files) > 0
+        assert 0 < entry["latency"]["median_ms"] <= entry["latency"]["max_ms"]
+        assert entry["train_seconds"] > 0 and entry["peak_force"] >= 0
+    assert desk["RL"]["robustness_pickup_2x"] is None or desk["RL"]["robustness_pickup_2x"]["n"] > 0
+    assert "| desk | RL |" in (args.out / "stage3" / "comparison.md").read_text()
+
+
+def test_masked_fit_step_samples_only_the_leading_rows():
+    # Rows past `rows` are NaN: one draw from them would turn every weight NaN.
+    model = MLP((8,), 1)
+    x = np.concatenate([np.ones((5, 3)), np.full((7, 3), np.nan)]).astype(np.float32)
+    data = {"x": jnp.asarray(x), "y": jnp.asarray(np.where(np.isnan(x[:, :1]), np.nan, 2.0), jnp.float32)}
+    loss = lambda p, b: (jnp.mean((model.apply(p, b["x"]) - b["y"]) ** 2), {})  # noqa: E731
+    fitter = make_fit(model, loss, x[0], FitConfig(batch_size=16, steps=20, eval_every=20))
+    state = jax.jit(lambda k: jax.lax.fori_loop(0, 20, lambda _, s: fitter.step(s, data, 5), fitter.init(k)))(
+        jax.random.PRNGKey(0))
+    assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree_util.tree_leaves(state.params))
+
+
+def test_minimum_count_is_the_first_count_reaching_the_threshold():
+    counts = (10, 20, 30, 40)
+    rates = {"pickup": [0.2, 0.85, 1.0, 1.0], "place": [0.0, 0.0, 0.5, 0.9]}
+    rng = np.random.default_rng(0)
+    outcomes = {}
+    for stage, per_count in rates.items():
+        # 2 seeds x 20 placements with exactly round(rate * 20) successes each
+        outcomes[stage] = np.stack([[rng.permutation(np.arange(20) < round(r * 20)) for _ in range(2)] for r in per_count])
+    result = sweep.minimum_count(outcomes, counts, n_boot=300)
+    assert result["pickup_80"]["count"] == 20 and result["pickup_100"]["count"] == 30
+    assert result["place_80"]["count"] == 40
+    lo, hi = result["pickup_80"]["ci"]
+    assert lo in counts and lo <= 20 <= (hi if hi is not None else 10**9)
+    never = sweep.minimum_count({s: np.zeros((4, 2, 20), bool) for s in ("pickup", "place")}, counts, n_boot=50)
+    assert never["pickup_80"] == {"stage": "pickup", "threshold": 0.8, "count": None, "ci": [None, None],
+                                  "reached_fraction": 0.0}
