@@ -77,6 +77,8 @@ def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | 
     out = grid_outcomes(rollout, np.asarray(config.magnitudes, np.float32), config.rollouts, seed=config.seed,
                         timing=timing)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
+    print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.rollouts} rollouts in "
+          f"{timing['wall_seconds']:.0f}s ({timing['cpu_seconds']:.0f} CPU s)", flush=True)
     return {
         "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
         "magnitudes": list(config.magnitudes), "rollouts": config.rollouts,

@@ -220,9 +220,13 @@ def run(env, episodes: Sequence, config: SweepConfig) -> dict:
             policy = q_policy(env, trainer.net, trainer.encoder)
         jax.block_until_ready(params)
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}
+        n = len(config.counts) * config.seeds
+        print(f"sweep {learner}: trained {n} settings in {timing['train_seconds']:.0f}s "
+              f"({timing['train_cpu_seconds']:.0f} CPU s); evaluating {n} x {config.rollouts} rollouts", flush=True)
         c0 = time.process_time()
         outcomes = evaluate_grid(env, policy, params, config, timing)
         timing["eval_cpu_seconds"] = time.process_time() - c0
+        print(f"sweep {learner}: evaluated in {timing['seconds']:.0f}s ({timing['eval_cpu_seconds']:.0f} CPU s)", flush=True)
         out[learner] = {**summarise(learner, outcomes, config), "timing": timing,
                         "per_rollout": {k: np.asarray(v).tolist() for k, v in outcomes.items() if k in STAGES}}
     return out
