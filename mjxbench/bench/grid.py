@@ -2,7 +2,8 @@
 
 A setting is whatever a rollout takes as data: a learner's parameters (one per demonstration
 count and training seed), a perturbation magnitude, both. `grid_outcomes(rollout, settings, n)`
-vmaps `rollout(setting, key)` over the settings and the first `n` placements of the test stream,
+runs `rollout(setting, keys)` (a make_rollout batch: the rollouts' keys in, [n] outcomes out) on
+the first `n` placements of the test stream, vmapped over the settings,
 splits the settings axis across the local devices, and runs the grid in equal chunks of settings
 (XLA:CPU hangs on MJX batches above MAX_CPU_BATCH_PER_DEVICE per device), so a whole grid costs
 one compile whatever its size. Every setting sees the same placements: differences between
@@ -33,7 +34,7 @@ def leading(tree) -> int:
 
 def grid_outcomes(rollout: Callable, settings, n_rollouts: int, seed: int = 0, purpose: str = "test",
                   timing: dict | None = None) -> dict[str, np.ndarray]:
-    """{outcome: (settings, n_rollouts) array} of rollout(setting, key) on placements 0..n_rollouts-1.
+    """{outcome: (settings, n_rollouts) array} of rollout(setting, keys) on placements 0..n_rollouts-1.
 
     `timing`, if given, receives "first_run_seconds" (compile + first chunk), "seconds", "chunks".
     """
@@ -50,7 +51,7 @@ def grid_outcomes(rollout: Callable, settings, n_rollouts: int, seed: int = 0, p
     padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[pad], settings)
     keys = placement_keys(purpose, seed, np.arange(n_rollouts))
     sharding = batch_sharding(n_dev)
-    grid = jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None))
+    grid = jax.vmap(rollout, in_axes=(0, None))
     run = jax.jit(grid, in_shardings=(sharding, NamedSharding(sharding.mesh, PartitionSpec())), out_shardings=sharding)
     parts, t0 = [], time.perf_counter()
     for c in range(chunks):

@@ -68,9 +68,9 @@ def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | 
     policy, params = artifact.load(path, env)
     steps = int(max_steps or episode_steps(path, base))
 
-    def rollout(magnitude, key):
+    def rollout(magnitude, keys):
         # Built at trace time around the traced magnitude; the policy's own env is the unscaled one.
-        return make_rollout(artifact.env_for(path, Scaled(base, magnitude)), policy, steps, chunk_steps=25)(params, key)
+        return make_rollout(artifact.env_for(path, Scaled(base, magnitude)), policy, steps, chunk_steps=25)(params, keys)
 
     timing: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
