@@ -36,8 +36,11 @@ def machine() -> dict:
     return {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
 
 
-def desk_demos(args, n: int) -> pathlib.Path:
-    """The Stage I demonstration store with at least n demonstrations (desk, joint_delta), collected if missing."""
+def desk_demos(args) -> pathlib.Path:
+    """The desk joint_delta store the sweep and the ablation share, collected if missing: enough
+    for the sweep's largest count and Stage I's --demos (episode i is demonstration-stream
+    placement i, so its first --demos episodes are Stage I's demonstrations)."""
+    n = max(args.demos, max(args.sweep.counts))
     return collect_demos.collect_to_store(collect_demos.Args(
         scene="desk", n=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
 
@@ -54,7 +57,7 @@ def sweep_stage(args) -> list[pathlib.Path]:
     t0, c0 = time.perf_counter(), time.process_time()
     n = max(config.counts)
     env = make("desk", action_space="joint_delta", perturbation="paper", episode_steps=config.episode_steps)
-    episodes, demos = load_demos(env, desk_demos(args, n), n)
+    episodes, demos = load_demos(env, desk_demos(args), n)
     learners = sweep.run(env, episodes, config)
     payload = {"scene": "desk", "demos": demos, "learners": learners, "machine": machine(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
@@ -67,7 +70,7 @@ def sweep_stage(args) -> list[pathlib.Path]:
 
 def ablation_runs(args) -> dict[str, train_dqn.Args]:
     """The DQN trained on Stage I's demonstrations with noise injection off and on (all else equal)."""
-    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args, args.demos), eval_rollouts=args.rollouts,
+    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args), n_demos=args.demos, eval_rollouts=args.rollouts,
                           resume=args.resume, tensorboard=False, dqn=args.ablation)
     return {f"desk_dqn_noise_{state}": dataclasses.replace(
         base, out=args.runs / f"dqn_noise_{state}",
