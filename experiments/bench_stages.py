@@ -19,10 +19,9 @@ import pathlib
 import time
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-import collect_demos
-import train_dqn
+from mjxbench.commands import collect_demos, train_dqn
 from mjxbench.agents.dqn import NoiseConfig
-from mjxbench.agents.networks import load_demos
+from mjxbench.learn.demos import load_demos
 from mjxbench.bench import compare, robustness, sweep
 from mjxbench.envs import make
 from mjxbench.policies import artifact
@@ -40,9 +39,9 @@ def desk_demos(args) -> pathlib.Path:
     """The desk joint_delta store the sweep and the ablation share, collected if missing: enough
     for the sweep's largest count and Stage I's --demos (episode i is demonstration-stream
     placement i, so its first --demos episodes are Stage I's demonstrations)."""
-    n = max(args.demos, max(args.sweep.counts))
+    n = max(args.n_demos, max(args.sweep.counts))
     return collect_demos.collect_to_store(collect_demos.Args(
-        scene="desk", n=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
+        scene="desk", n_demos=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
 
 
 def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:
@@ -70,7 +69,7 @@ def sweep_stage(args) -> list[pathlib.Path]:
 
 def ablation_runs(args) -> dict[str, train_dqn.Args]:
     """The DQN trained on Stage I's demonstrations with noise injection off and on (all else equal)."""
-    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args), n_demos=args.demos, eval_rollouts=args.rollouts,
+    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args), n_demos=args.n_demos, eval_rollouts=args.eval_rollouts,
                           resume=args.resume, tensorboard=False, dqn=args.ablation)
     return {f"desk_dqn_noise_{state}": dataclasses.replace(
         base, out=args.runs / f"dqn_noise_{state}",

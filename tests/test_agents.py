@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxbench.agents import checkpoint as ckpt
+from mjxbench.learn import loop
+from mjxbench.learn import state as ckpt
 from mjxbench.agents import dqn, hrl, mlp_bc
-from mjxbench.agents.networks import DemoSteps, demo_steps
+from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.demos.collect import ee_delta_labels
 from mjxbench.demos.dataset import Episode
 from mjxbench.demos.expert import make_expert
@@ -26,9 +27,9 @@ from mjxbench.policies import Policy
 
 STEPS = 70  # the joint_delta expert has the panel lifted by ~45 steps
 N_DEMOS, N_EVAL = 8, 8
-CONFIG = dqn.DQNConfig(alphas=(1.0,), offline_updates=600, chunk=100, num_envs=2, batch_size=64, buffer_size=256,
+CONFIG = dqn.DQNConfig(alphas=(1.0,), offline_updates=600, steps_per_chunk=100, num_envs=2, batch_size=64, buffer_size=256,
                        eps_decay=10)
-ONLINE = dataclasses.replace(CONFIG, chunk=2, online_iterations=4)
+ONLINE = dataclasses.replace(CONFIG, steps_per_chunk=2, online_iterations=4)
 
 
 def switch_policy(expert: Policy, agent: Policy) -> Policy:
@@ -127,7 +128,7 @@ def test_q_values_move_toward_td_target(desk):
     before = td_error(state)
     # With no target update (period > updates) and no double-Q the TD target is a fixed
     # regression target, so the error against it must fall.
-    frozen = dataclasses.replace(CONFIG, chunk=300, offline_updates=300, target_period=1000, margin_weight=0.0,
+    frozen = dataclasses.replace(CONFIG, steps_per_chunk=300, offline_updates=300, target_period=1000, margin_weight=0.0,
                                  double_q=False)
     trainer = dqn.make_trainer(desk["env"], frozen, desk["train"], desk["val"])
     state, _ = jax.jit(jax.vmap(trainer.offline, in_axes=(0, None, None)))(state, trainer.demo, trainer.val)
@@ -135,7 +136,7 @@ def test_q_values_move_toward_td_target(desk):
 
 
 def test_bc_loss_falls_and_overfits(desk):
-    problem = mlp_bc.make_bc(desk["train"], desk["val"], mlp_bc.BCConfig(fit=mlp_bc.FitConfig(steps=1500, eval_every=100)))
+    problem = mlp_bc.make_bc(desk["train"], desk["val"], mlp_bc.BCConfig(fit=mlp_bc.FitConfig(steps=1500, steps_per_chunk=100)))
     _, curves = mlp_bc.fit_seeds(problem.fitter, problem.train, problem.val, [0, 1])
     train_loss = np.asarray(curves["train_loss"])
     assert np.all(train_loss[-1] < 0.3 * train_loss[0])
@@ -158,13 +159,13 @@ def test_online_phase_and_resume_equivalence(desk, trained, tmp_path):
     online = trained["online"]
     stages = [("online", online, 2)]
     meta = {"scene": "desk", "config": dataclasses.asdict(ONLINE)}
-    straight, history = ckpt.run_resumable(stages, trained["state"], directory=tmp_path / "a", meta=meta, every=1)
+    straight, history = loop.run_resumable(stages, trained["state"], directory=tmp_path / "a", meta=meta, every=1)
     assert int(straight.iterations[0]) == trained["state"].iterations[0] + 4
     assert int(straight.buffer.current_index[0]) == 4 * ONLINE.num_envs  # every env step stored
 
     # An interrupted run: one chunk, then a fresh process restores and finishes.
-    ckpt.run_resumable([("online", online, 1)], trained["state"], directory=tmp_path / "b", meta=meta, every=1)
-    resumed, resumed_history = ckpt.run_resumable(stages, trained["state"], directory=tmp_path / "b", meta=meta,
+    loop.run_resumable([("online", online, 1)], trained["state"], directory=tmp_path / "b", meta=meta, every=1)
+    resumed, resumed_history = loop.run_resumable(stages, trained["state"], directory=tmp_path / "b", meta=meta,
                                                   every=1, resume=True)
     same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), straight, resumed)
     assert all(jax.tree_util.tree_leaves(same)), "resumed run diverged from the uninterrupted one"
@@ -194,15 +195,15 @@ def test_checkpoint_refuses_other_scene_and_shape(desk, trained, tmp_path):
 def test_run_resumable_refuses_to_overwrite(tmp_path):
     state = {"x": jnp.zeros(2)}
     step = lambda s: ({"x": s["x"] + 1}, {"v": s["x"].sum()})  # noqa: E731
-    ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"}, every=1)
+    loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"}, every=1)
     with pytest.raises(ckpt.CheckpointError, match="--resume"):
-        ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"})
+        loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "desk"})
     with pytest.raises(ckpt.CheckpointError, match="different run"):
-        ckpt.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "ground"}, resume=True)
+        loop.run_resumable([("s", step, 2)], state, directory=tmp_path, meta={"scene": "ground"}, resume=True)
 
 
 def test_hrl_heads_train_separately_and_high_level_learns_phase(desk):
-    agent = hrl.make_hrl(desk["env"], hrl.HRLConfig(subgoal_fit=mlp_bc.FitConfig(steps=600, eval_every=100)),
+    agent = hrl.make_hrl(desk["env"], hrl.HRLConfig(subgoal_fit=mlp_bc.FitConfig(steps=600, steps_per_chunk=100)),
                          dataclasses.replace(CONFIG, offline_updates=100), desk["train"], desk["val"])
     assert agent.subgoal_history["val_phase_accuracy"][-1] > 0.9
     trainer = agent.trainer
@@ -219,9 +220,9 @@ def test_hrl_heads_train_separately_and_high_level_learns_phase(desk):
 def test_config_errors_name_the_value():
     with pytest.raises(ValueError, match="alphas"):
         dqn.DQNConfig(alphas=(0.0,))
-    with pytest.raises(ValueError, match="offline_updates=150 must be >= 0 and a multiple of chunk=100"):
+    with pytest.raises(ValueError, match="offline_updates=150 must be >= 0 and a multiple of steps_per_chunk=100"):
         dqn.DQNConfig(offline_updates=150)
-    with pytest.raises(ValueError, match="steps=150 must be a multiple of eval_every=100"):
+    with pytest.raises(ValueError, match="steps=150 must be a multiple of steps_per_chunk=100"):
         mlp_bc.FitConfig(steps=150)
 
 

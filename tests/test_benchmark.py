@@ -76,7 +76,7 @@ def test_quick_tables_1_and_2_are_results_of_the_quick_protocol(quick):
             _provenance(result)
             for stage in STAGES:
                 block = result[stage]
-                assert block["n"] % args.rollouts == 0 and 0 <= block["ci"][0] <= block["rate"] <= block["ci"][1] <= 1
+                assert block["n"] % args.eval_rollouts == 0 and 0 <= block["ci"][0] <= block["rate"] <= block["ci"][1] <= 1
             assert result["scene"] == "desk"
 
 
@@ -135,7 +135,7 @@ def test_masked_fit_step_samples_only_the_leading_rows():
     x = np.concatenate([np.ones((5, 3)), np.full((7, 3), np.nan)]).astype(np.float32)
     data = {"x": jnp.asarray(x), "y": jnp.asarray(np.where(np.isnan(x[:, :1]), np.nan, 2.0), jnp.float32)}
     loss = lambda p, b: (jnp.mean((model.apply(p, b["x"]) - b["y"]) ** 2), {})  # noqa: E731
-    fitter = make_fit(model, loss, x[0], FitConfig(batch_size=16, steps=20, eval_every=20))
+    fitter = make_fit(model, loss, x[0], FitConfig(batch_size=16, steps=20, steps_per_chunk=20))
     state = jax.jit(lambda k: jax.lax.fori_loop(0, 20, lambda _, s: fitter.step(s, data, 5), fitter.init(k)))(
         jax.random.PRNGKey(0))
     assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree_util.tree_leaves(state.params))

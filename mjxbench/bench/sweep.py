@@ -31,7 +31,9 @@ from matplotlib.figure import Figure
 
 from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, q_policy, transitions
 from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, bc_policy, make_fit, seed_keys
-from mjxbench.agents.networks import MLP, DemoSteps, Normalizer, demo_steps
+from mjxbench.agents.networks import MLP
+from mjxbench.learn.demos import DemoSteps, demo_steps
+from mjxbench.learn.normalize import Normalizer
 from mjxbench.bench.grid import grid_outcomes
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval.evaluator import STAGES, make_rollout
@@ -51,7 +53,7 @@ class SweepConfig:
     episode_steps: int = 150  # evaluation episode length (Stage I's)
     learners: tuple[str, ...] = LEARNERS
     # Stage I's MLP (5-sample single-pass smoothing of the lattice motion) at a sweep budget.
-    bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, eval_every=2000))
+    bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
     # The offline phase at Stage I's selected alpha (results/table1/desk_dqn.json: 1.0).
     dqn: DQNConfig = DQNConfig(offline_updates=1000, online_iterations=0, alphas=(1.0,))
     bootstrap: int = 1000  # replicates of the minimum-count interval
@@ -82,7 +84,7 @@ def prefix_rows(steps: DemoSteps, counts: Sequence[int]) -> np.ndarray:
 
 
 def _stack(norms: Sequence[Normalizer]) -> Normalizer:
-    return Normalizer(jnp.stack([n.mean for n in norms]), jnp.stack([n.std for n in norms]))
+    return Normalizer(jnp.stack([n.center for n in norms]), jnp.stack([n.scale for n in norms]))
 
 
 def _padded(rows: np.ndarray) -> np.ndarray:
@@ -105,7 +107,7 @@ def train_mlp(steps: DemoSteps, config: SweepConfig):
     obs_norm = _stack([Normalizer.fit(steps.obs[:r]) for r in rows])
     dq_norm = _stack([Normalizer.fit(steps.dq[:r]) for r in rows])
     idx = _padded(rows)
-    data = {"x": jax.vmap(lambda nm, i: nm(jnp.asarray(steps.obs)[i]))(obs_norm, idx),
+    data = {"x": jax.vmap(lambda nm, i: nm.normalize(jnp.asarray(steps.obs)[i]))(obs_norm, idx),
             "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx]}
     model = MLP(config.bc.hidden, n + 1)
     keys = seed_keys(range(config.seeds))
