@@ -4,6 +4,7 @@
     python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage all --checkpoints checkpoints/  # also rebuild every shipped policy
+    python experiments/benchmark.py --stage 3 | sweep | robustness      # see experiments/bench_stages.py
 
 Stage 1, per scene of --rl-scenes: --n-demos scripted-expert demonstrations driven in joint_delta
 (the demonstration placement stream), then on the SAME demonstrations the MLP (regression, acting
@@ -36,11 +37,14 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import bench_stages
 from mjxbench.learn.loop import run_cli
 from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
 from mjxbench.demos.collect import CollectConfig
+from mjxbench.bench.robustness import RobustnessConfig
+from mjxbench.bench.sweep import SweepConfig
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
 from mjxbench.policies import reference
@@ -54,7 +58,7 @@ EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows: reported, not shipped
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    stage: Literal["1", "2", "all"] = "all"
+    stage: Literal["1", "2", "sweep", "robustness", "3", "all"] = "all"  # all: in this order
     quick: bool = False  # CI size: every stage end to end in minutes; the numbers are no result
     out: pathlib.Path = pathlib.Path("results")
     runs: pathlib.Path = pathlib.Path("runs/benchmark")  # trainer run directories (checkpoints, curves)
@@ -74,6 +78,12 @@ class Args:
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
     resume: bool = False  # continue killed trainer runs
     reuse: bool = False  # keep a run whose <runs>/<name>/result.json has the same config
+    sweep: SweepConfig = SweepConfig()  # --stage sweep: counts x seeds, one program per learner
+    robustness: RobustnessConfig = RobustnessConfig()  # --stage robustness: magnitudes, placements
+    policies: pathlib.Path = pathlib.Path("checkpoints")  # shipped policies robustness (and Stage III) evaluate
+    robust_families: tuple[str, ...] = bench_stages.RL_FAMILIES  # of --policies; the VLA ones render cameras
+    # The DQN of the noise-injection ablation (trained twice, --dqn.noise.enabled off and on): Stage I's.
+    ablation: DQNConfig = train_dqn.Args().dqn
 
 
 def quick(args: Args) -> Args:
@@ -83,8 +93,18 @@ def quick(args: Args) -> Args:
     defaults = Args()
     where = {name: base / sub for name, sub in (("out", "results"), ("runs", "runs"), ("data", "data"))
              if getattr(args, name) == getattr(defaults, name)}
-    return dataclasses.replace(args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2,
-                               scenes=("desk",), rl_scenes=("desk",))
+    tiny = FitConfig(steps=100, steps_per_chunk=100)
+    return dataclasses.replace(
+        args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2, scenes=("desk",),
+        rl_scenes=("desk",),
+        sweep=dataclasses.replace(args.sweep, counts=(4, 8), seeds=2, rollouts=4, bootstrap=200,
+                                  bc=dataclasses.replace(args.sweep.bc, fit=tiny),
+                                  dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, steps_per_chunk=100)),
+        robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), rollouts=4),
+        robust_families=("mlp",), ablation=QUICK_DQN)
+
+
+QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4)
 
 
 def collect(args: Args, scene: str, n: int, action_space: str, images: bool = False) -> pathlib.Path:
@@ -123,8 +143,7 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
                                                            out=args.runs / f"{scene}_mlp_ee"))}
     if args.quick:
         short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, steps_per_chunk=100))),
-                 train_dqn.Args: lambda a: dataclasses.replace(a, dqn=DQNConfig(offline_updates=100, online_iterations=20,
-                                                                                steps_per_chunk=10, num_envs=4))}
+                 train_dqn.Args: lambda a: dataclasses.replace(a, dqn=QUICK_DQN)}
         runs = {name: (main, short[type(a)](a)) for name, (main, a) in runs.items()}
     return {name: runs[name] for name in names}
 
@@ -203,6 +222,12 @@ def main(args: Args) -> list[pathlib.Path]:
         written += stage1(args)
     if args.stage in ("2", "all"):
         written += stage2(args)
+    if args.stage in ("sweep", "all"):
+        written += bench_stages.sweep_stage(args)
+    if args.stage in ("robustness", "all"):
+        written += bench_stages.robustness_stage(args)
+    if args.stage in ("3", "all"):
+        written += bench_stages.stage3(args)
     report.regenerate_readme(args.out)
     print(f"benchmark stage {args.stage}{' (quick)' if args.quick else ''}: {len(written)} result files in "
           f"{args.out}, tables in {args.out / report.README}, {time.perf_counter() - t0:.0f}s")
