@@ -96,3 +96,25 @@ def test_a_bound_env_is_the_task_it_is_given(family_envs):
     # ... and differs from what the template task looks like (so the comparison can fail).
     first, _ = observe([x[0] for x in data.select(np.array([0]))], key)
     assert not np.allclose(first["object"], obs["object"], atol=1e-3)
+
+
+
+def test_one_family_program_collects_every_task(tasks):
+    """Two tasks of a family in one compiled recorded rollout: each episode is its own task's."""
+    from mjxbench.demos.collect import CollectConfig
+    from mjxbench.demos.corpus import FamilyCollector
+    from mjxbench.demos.expert import ExpertConfig
+    from mjxbench.eval.evaluator import rollout_keys
+
+    family = by_family(tasks)["panda_stand"][:2]
+    config = CollectConfig(max_steps=150, require="pickup")
+    collector = FamilyCollector(family, ExpertConfig(), config)
+    episodes, outcome = collector.round(0)
+    assert [t for t, _, _ in episodes] == [0, 1]
+    assert np.all(outcome["pickup"]), outcome["pickup"]
+    for t, index, episode in episodes:
+        assert episode is not None and episode.length > 1
+        # Step 0 is task t's own reset from that rollout's placement key (reset takes split(key, 3)[0]).
+        key = jax.random.split(rollout_keys(config.seed, np.array([index]), config.purpose)[0], 3)[0]
+        own = jax.jit(PanelEnv(family[t], action_space="ee_delta").reset)(key)
+        np.testing.assert_allclose(episode["obs/object"][0], np.asarray(own.obs["object"]), atol=1e-5)

@@ -28,7 +28,7 @@ from mjxbench.demos.collect import CollectConfig, _image_observer, episode_from_
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.expert import ExpertConfig, intended_action, make_expert
 from mjxbench.envs.panel_env import PanelEnv
-from mjxbench.eval.evaluator import make_rollout, rollout_keys
+from mjxbench.eval.evaluator import make_rollout, per_rollout, rollout_keys
 from mjxbench.scenes.corpus import by_family
 from mjxbench.sharding import batch_sharding, check_cpu_batch, devices_for
 
@@ -140,7 +140,7 @@ class FamilyCollector:
             env = bind(template, self.data.rebuild(varying))
             run = make_rollout(env, make_expert(env, expert), self.max_steps, record=True,
                                observe=_image_observer(env, config), label=intended_action)
-            return run(None, key)
+            return per_rollout(run)(None, key)
 
         self.batch_size = len(tasks) * per_task
         n_dev = devices_for(self.batch_size)

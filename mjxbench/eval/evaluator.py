@@ -144,6 +144,12 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
     return rollout
 
 
+def per_rollout(run):
+    """A batched `make_rollout` function as fn(params, key) for one rollout, for callers that vmap
+    over what varies per rollout besides the key (task data, heads)."""
+    return lambda params, key: jax.tree_util.tree_map(lambda x: x[0], run(params, key[None]))
+
+
 class Evaluator:
     """Compiles the batched rollout once per (env, policy, batch shape) and reuses it."""
 

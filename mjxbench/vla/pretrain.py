@@ -22,7 +22,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from mjxbench.demos.dataset import META_FILE, Dataset
-from mjxbench.eval.evaluator import STAGES, make_rollout, rollout_keys
+from mjxbench.eval.evaluator import STAGES, make_rollout, per_rollout, rollout_keys
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.sharding import batch_sharding, check_cpu_batch, devices_for
 from mjxbench.vla.data import DataConfig, Frames, load_frames
@@ -104,7 +104,7 @@ def heads_program(env, policy, batch: int, max_steps: int, check_every: int | No
     (``run.lower(...).compile()`` into the persistent cache) while the heads still train saves
     that time at evaluation.
     """
-    rollout = make_rollout(env, policy, max_steps, chunk_steps=check_every)
+    rollout = per_rollout(make_rollout(env, policy, max_steps, chunk_steps=check_every))
 
     def one(head, key, rest):
         return rollout({**rest, "head": head}, key)
