@@ -4,7 +4,7 @@
     python experiments/benchmark.py --stage 2                 # Table 2: pi0 / pi05 / openvla per scene
     python experiments/benchmark.py --stage all --quick      # every stage at CI size, under runs/benchmark-quick/
     python experiments/benchmark.py --stage all --checkpoints checkpoints/  # also rebuild every shipped policy
-    python experiments/benchmark.py --stage 3 | sweep | robustness      # see experiments/bench_stages.py
+    python experiments/benchmark.py --stage 3 | sweep | robustness      # see mjxbench/bench/stages.py
 
 Stage 1, per scene of --rl-scenes: --n-demos scripted-expert demonstrations driven in joint_delta
 (the demonstration placement stream), then on the SAME demonstrations the MLP (regression, acting
@@ -37,7 +37,7 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-import bench_stages
+from mjxbench.bench import stages as bench_stages
 from mjxbench.learn.loop import run_cli
 from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
@@ -97,10 +97,10 @@ def quick(args: Args) -> Args:
     return dataclasses.replace(
         args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2, scenes=("desk",),
         rl_scenes=("desk",),
-        sweep=dataclasses.replace(args.sweep, counts=(4, 8), seeds=2, rollouts=4, bootstrap=200,
+        sweep=dataclasses.replace(args.sweep, counts=(4, 8), seeds=2, eval_rollouts=4, bootstrap=200,
                                   bc=dataclasses.replace(args.sweep.bc, fit=tiny),
                                   dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, steps_per_chunk=100)),
-        robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), rollouts=4),
+        robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), eval_rollouts=4),
         robust_families=("mlp",), ablation=QUICK_DQN)
 
 

@@ -94,8 +94,8 @@ def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
     for learner in result["learners"].values():
         assert [row["n_demos"] for row in learner["curve"]] == list(cfg.counts)
         for row, outcomes in zip(learner["curve"], learner["per_rollout"]["pickup"], strict=True):
-            assert np.shape(outcomes) == (cfg.seeds, cfg.rollouts)
-            assert row["pickup"]["n"] == cfg.seeds * cfg.rollouts
+            assert np.shape(outcomes) == (cfg.seeds, cfg.eval_rollouts)
+            assert row["pickup"]["n"] == cfg.seeds * cfg.eval_rollouts
             assert row["pickup"]["successes"] == int(np.sum(outcomes))
             assert row["pickup"]["per_seed"] == pytest.approx(np.mean(outcomes, 1).tolist())
         assert set(learner["min_demos"]) == {"pickup_80", "pickup_100", "place_80"}
@@ -110,9 +110,9 @@ def test_quick_robustness_covers_the_magnitudes_and_the_noise_ablation(quick):
     for name in summary["policies"]:
         curve = _json(args.out / "robustness" / f"{name}.json")
         assert curve["magnitudes"] == list(args.robustness.magnitudes)
-        assert [b["n"] for b in curve["pickup"]] == [args.robustness.rollouts] * len(curve["magnitudes"])
+        assert [b["n"] for b in curve["pickup"]] == [args.robustness.eval_rollouts] * len(curve["magnitudes"])
     on = _json(args.out / "robustness" / "desk_dqn_noise_on.json")
-    assert on["ablation"]["noise"] == "on" and on["config"]["rollouts"] == args.robustness.rollouts
+    assert on["ablation"]["noise"] == "on" and on["config"]["eval_rollouts"] == args.robustness.eval_rollouts
     assert "desk_mlp" in summary["policies"]  # a shipped policy from checkpoints/
 
 

@@ -27,15 +27,15 @@ from mjxbench.policies import artifact
 @dataclasses.dataclass(frozen=True)
 class RobustnessConfig:
     magnitudes: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # x the training range
-    rollouts: int = 20  # test placements per magnitude
+    eval_rollouts: int = 20  # test placements per magnitude
     seed: int = 0  # of the test placement stream
     perturbation: str = "paper"  # the range m = 1 means
 
     def __post_init__(self):
         if not self.magnitudes or any(not 0 <= m <= 10 for m in self.magnitudes):
             raise ValueError(f"magnitudes={self.magnitudes} must be a non-empty tuple of scales in [0, 10] (1: the training range)")
-        if self.rollouts < 1:
-            raise ValueError(f"rollouts={self.rollouts} must be >= 1")
+        if self.eval_rollouts < 1:
+            raise ValueError(f"eval_rollouts={self.eval_rollouts} must be >= 1")
 
 
 class Scaled:
@@ -74,14 +74,14 @@ def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | 
 
     timing: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
-    out = grid_outcomes(rollout, np.asarray(config.magnitudes, np.float32), config.rollouts, seed=config.seed,
+    out = grid_outcomes(rollout, np.asarray(config.magnitudes, np.float32), config.eval_rollouts, seed=config.seed,
                         timing=timing)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
-    print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.rollouts} rollouts in "
+    print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.eval_rollouts} rollouts in "
           f"{timing['wall_seconds']:.0f}s ({timing['cpu_seconds']:.0f} CPU s)", flush=True)
     return {
         "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
-        "magnitudes": list(config.magnitudes), "rollouts": config.rollouts,
+        "magnitudes": list(config.magnitudes), "eval_rollouts": config.eval_rollouts,
         **{stage: [rate_with_ci(np.asarray(row, bool)) for row in out[stage]] for stage in STAGES},
         "peak_force": [float(np.mean(row)) for row in out["peak_force"]],
         "timing": timing,

@@ -48,7 +48,7 @@ THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
 class SweepConfig:
     counts: tuple[int, ...] = tuple(range(10, 201, 10))  # the paper's increments of 10
     seeds: int = 3  # training seeds per count
-    rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
+    eval_rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
     eval_seed: int = 0  # seed of the test placement stream
     episode_steps: int = 150  # evaluation episode length (Stage I's)
     learners: tuple[str, ...] = LEARNERS
@@ -62,8 +62,8 @@ class SweepConfig:
         counts = tuple(self.counts)
         if not counts or any(c < 1 for c in counts) or list(counts) != sorted(set(counts)):
             raise ValueError(f"counts={counts} must be increasing positive demonstration counts, e.g. 10 20 ... 200")
-        if self.seeds < 1 or self.rollouts < 1:
-            raise ValueError(f"seeds={self.seeds} and rollouts={self.rollouts} must be >= 1")
+        if self.seeds < 1 or self.eval_rollouts < 1:
+            raise ValueError(f"seeds={self.seeds} and eval_rollouts={self.eval_rollouts} must be >= 1")
         unknown = set(self.learners) - set(LEARNERS)
         if unknown:
             raise ValueError(f"learners {sorted(unknown)} unknown; choose from {list(LEARNERS)}")
@@ -157,8 +157,8 @@ def evaluate_grid(env, policy, params, config: SweepConfig, timing: dict | None 
     c, s = len(config.counts), config.seeds
     flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(c * s, *a.shape[2:]), params)
     rollout = make_rollout(env, policy, config.episode_steps, chunk_steps=25)
-    out = grid_outcomes(rollout, flat, config.rollouts, seed=config.eval_seed, timing=timing)
-    return {k: v.reshape(c, s, config.rollouts) for k, v in out.items()}
+    out = grid_outcomes(rollout, flat, config.eval_rollouts, seed=config.eval_seed, timing=timing)
+    return {k: v.reshape(c, s, config.eval_rollouts) for k, v in out.items()}
 
 
 def minimum_count(outcomes: dict[str, np.ndarray], counts: Sequence[int], n_boot: int, seed: int = 0) -> dict:
@@ -224,7 +224,7 @@ def run(env, episodes: Sequence, config: SweepConfig) -> dict:
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}
         n = len(config.counts) * config.seeds
         print(f"sweep {learner}: trained {n} settings in {timing['train_seconds']:.0f}s "
-              f"({timing['train_cpu_seconds']:.0f} CPU s); evaluating {n} x {config.rollouts} rollouts", flush=True)
+              f"({timing['train_cpu_seconds']:.0f} CPU s); evaluating {n} x {config.eval_rollouts} rollouts", flush=True)
         c0 = time.process_time()
         outcomes = evaluate_grid(env, policy, params, config, timing)
         timing["eval_cpu_seconds"] = time.process_time() - c0
@@ -252,7 +252,7 @@ def figure(sweep: dict) -> Figure:
     axes[0].set_ylabel("success on test placements (%)")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"Sample efficiency on {sweep['scene']} ({sweep['config']['seeds']} seeds x "
-                 f"{sweep['config']['rollouts']} placements per count)")
+                 f"{sweep['config']['eval_rollouts']} placements per count)")
     fig.tight_layout()
     return fig
 

@@ -330,7 +330,7 @@ def directory_tables(root: str | os.PathLike) -> str:
         if paper is not None:
             header = TABLE1_HEADER if table is table1 else TABLE2_HEADER
             parts += ["The paper:", "\n".join([header, "|---|---|---|---|---|", *paper])]
-    for title, pattern in EXTRA_SECTIONS:  # written by experiments/bench_stages.py, beside their JSON and figure
+    for title, pattern in EXTRA_SECTIONS:  # written by mjxbench/bench/stages.py, beside their JSON and figure
         for md in sorted(root.glob(pattern)):
             figure = md.with_suffix(".png").relative_to(root).as_posix()
             parts += [f"## {title}", md.read_text(encoding="utf-8").strip(), f"![{title}]({figure})"]

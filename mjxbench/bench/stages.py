@@ -62,7 +62,7 @@ def sweep_stage(args) -> list[pathlib.Path]:
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick},
                **provenance(config)}
-    title = (f"Fewest demonstrations reaching each threshold (desk; {config.seeds} seeds x {config.rollouts} test "
+    title = (f"Fewest demonstrations reaching each threshold (desk; {config.seeds} seeds x {config.eval_rollouts} test "
              f"placements per count, counts {config.counts[0]}..{config.counts[-1]}; [95% bootstrap interval])")
     return write(args.out / "sweep", "desk", payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
 
@@ -99,7 +99,7 @@ def robustness_stage(args) -> list[pathlib.Path]:
     summary = {"policies": sorted(curves), "ablation": ablation, "machine": machine(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick}, **provenance(config)}
-    title = (f"Success vs perturbation magnitude ({config.rollouts} test placements per magnitude; 1x = the "
+    title = (f"Success vs perturbation magnitude ({config.eval_rollouts} test placements per magnitude; 1x = the "
              f"'{config.perturbation}' range the policies were trained on)")
     return written + write(out, "robustness", summary, title + "\n\n" + robustness.table(curves), robustness.figure(curves))
 
