@@ -2,8 +2,9 @@
 
     python experiments/ship_policy.py runs/desk_pi0/artifact --result runs/desk_pi0/result.json
     python experiments/ship_policy.py checkpoints/desk_pi0 --result results/table2/desk_pi0.json
+    python experiments/ship_policy.py runs/pretrain/artifact --result runs/pretrain/test.json --name pretrained_pi05
 
-The artifact is copied to <checkpoints>/<scene>_<family>/ (unless it is already there), replayed
+The artifact is copied to <checkpoints>/<scene>_<family>/ (or --name; unless it is already there), replayed
 on its first --ci-rollouts test placements exactly as tests/test_cli_smoke.py replays it, and
 expected.json records that replay's config and, per stage, the hull of the replay's interval and
 the one in --result (the policy's evaluator result on its test placements, e.g. 50 of them); see
@@ -32,11 +33,12 @@ class Args:
     result: pathlib.Path  # its evaluator result JSON on the test placements (a trainer's or evaluate.py's)
     checkpoints: pathlib.Path = ROOT / "checkpoints"
     ci_rollouts: int = 4  # test placements the CI check replays
+    name: str | None = None  # its directory under --checkpoints (default <scene>_<family>, e.g. pretrained_pi05)
 
 
 def main(args: Args) -> pathlib.Path:
     test = json.loads(args.result.read_text())
-    dest = reference.ship(args.artifact, args.checkpoints, test, args.ci_rollouts)
+    dest = reference.ship(args.artifact, args.checkpoints, test, args.ci_rollouts, args.name)
     exp = reference.expected(dest)
     print(f"{dest}: " + "  ".join(
         f"{s} {format_rate(test[s])} over {test[s]['n']}, replay {exp[f'{s}_measured']['replay']['successes']}/"

@@ -63,3 +63,23 @@ def test_readme_lists_each_shipped_policy_and_keeps_the_notes_below(tmp_path):
     (dest / reference.EXPECTED).write_text(json.dumps({"rollouts": 4, "pickup": [0.5, 1.0], "pickup_observed": 1.0}))
     with pytest.raises(ValueError, match="desk_mlp/expected.json was not written by reference.ship.*ship_policy.py"):
         reference.write_readme(tmp_path)
+
+
+def test_ship_names_its_destination_and_never_replaces_the_scene_reference_under_another_name(tmp_path, monkeypatch):
+    # The replay itself is what tests/test_cli_smoke.py checks; here only where ship puts things.
+    monkeypatch.setattr(reference, "replay", lambda path, config: _result(4, pickup=4, place=0, align=0))
+    root = tmp_path / "ckpt"
+    reference_copy = shutil.copytree(SHIPPED, root / "desk_mlp")
+    before = {p.name: p.read_bytes() for p in reference_copy.iterdir()}
+    test = _result(50, pickup=49, place=9, align=9)
+    dest = reference.ship(SHIPPED, root, test, name="pretrained_mlp")
+    assert dest == root / "pretrained_mlp" and (dest / reference.EXPECTED).is_file()
+    assert {p.name: p.read_bytes() for p in reference_copy.iterdir()} == before
+    assert "| `pretrained_mlp` | desk | joint_delta |" in (root / "README.md").read_text()
+    assert reference.ship(SHIPPED, tmp_path / "fresh", test) == tmp_path / "fresh" / "desk_mlp"  # the default name
+    # Re-recording a shipped policy keeps its directory, whatever its scene and family.
+    assert reference.ship(dest, root, test) == dest
+    assert {p.name: p.read_bytes() for p in reference_copy.iterdir()} == before
+    for bad in ("", "../desk_mlp", "a/b", "."):
+        with pytest.raises(ValueError, match="is not a directory name under"):
+            reference.ship(SHIPPED, root, test, name=bad)

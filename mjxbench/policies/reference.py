@@ -1,4 +1,4 @@
-"""Reference policies: artifacts shipped in checkpoints/<scene>_<family>/ with the rates CI checks.
+"""Reference policies: artifacts shipped in checkpoints/<name>/ (default <scene>_<family>) with the rates CI checks.
 
     dest = ship(artifact_dir, checkpoints, test_result)   # copy, replay, write expected.json
     result = replay(dest)                                 # what tests/test_cli_smoke.py runs
@@ -80,12 +80,14 @@ def replay_config(test: Mapping, rollouts: int) -> dict:
             "devices": jax.local_device_count(), "check_every": EvalConfig.check_every}
 
 
-def ship(source, root, test: Mapping, rollouts: int = 4) -> pathlib.Path:
-    """Copy the artifact `source` to <root>/<scene>_<family>/, replay it and write its expected.json.
+def ship(source, root, test: Mapping, rollouts: int = 4, name: str | None = None) -> pathlib.Path:
+    """Copy the artifact `source` to <root>/<name>/, replay it and write its expected.json.
 
     `test` is the policy's evaluator result on its test placements (stream "test", e.g. 50 of
-    them); `rollouts` are the placements CI replays. `source` may already be the destination
-    (re-recording a shipped policy's expected.json).
+    them); `rollouts` are the placements CI replays. `name` defaults to <scene>_<family>, the
+    scene's reference policy of that family; another policy of the same scene and family (e.g. a
+    pretrained head) needs its own name so it does not replace that one. `source` may already be
+    a directory of `root` (re-recording a shipped policy's expected.json): it keeps its name.
     """
     if test.get("stream", {}).get("purpose") != "test":
         raise ValueError(f"the result to ship with was not scored on the test stream ({test.get('stream')}); "
@@ -96,7 +98,12 @@ def ship(source, root, test: Mapping, rollouts: int = 4) -> pathlib.Path:
     if size > MAX_BYTES:
         raise ValueError(f"the artifact {src} is {size / 2**20:.1f} MiB, over {MAX_BYTES / 2**20:.0f} MiB: train a "
                          "smaller network (e.g. --head.width / --head.depth, --bc.hidden)")
-    dest = pathlib.Path(root) / f"{spec.scene}_{spec.family}"
+    if name is None:  # a shipped policy being re-recorded keeps its directory
+        name = src.name if src.parent.resolve() == pathlib.Path(root).resolve() else f"{spec.scene}_{spec.family}"
+    if not name or pathlib.Path(name).name != name or name.startswith("."):
+        raise ValueError(f"name={name!r} is not a directory name under {root}: pass a plain name, e.g. "
+                         f"'pretrained_{spec.family}'")
+    dest = pathlib.Path(root) / name
     if dest.resolve() != src.resolve():
         if dest.exists():
             shutil.rmtree(dest)
