@@ -11,7 +11,8 @@ Stage 1, per scene of --rl-scenes: --n-demos scripted-expert demonstrations driv
 on the joint lattice), the DQN and the hierarchical agent, each evaluated on the same --eval-rollouts
 perturbed test placements and the fixed placement. Desk is Table 1 as the paper ran it, with one
 extra, labelled row: the MLP on ee_delta demonstrations acting through IK (mlp_ee, desk only);
-the other scenes get their own table with Table 1's columns. Stage 2: the three VLA variants per
+the other scenes get their own table with Table 1's columns (ground's demonstrations are those
+that pick up: the joint_delta expert never inserts the ground panel, RL_DEMO_REQUIRE). Stage 2: the three VLA variants per
 scene of --scenes through experiments/finetune_flow_head.py, on one demonstration store with
 images per scene (--n-demos-desk / --n-demos-ground). Every trainer's own main runs with its own
 defaults except what is set here; each writes its run under <runs>/, and its result JSON (config,
@@ -54,6 +55,10 @@ from mjxbench.provenance import to_json_safe, write_result_json
 VARIANTS = ("pi0", "pi05", "openvla")
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
 EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows: reported, not shipped
+# The stage Stage I's demonstrations must reach, per scene (default align). The joint_delta expert
+# lifts the ground panel in 16 of 16 test placements but inserts it in none (0 of 400 collection
+# attempts aligned: the 0.1 rad lattice), so ground's demonstrations are the ones that pick up.
+RL_DEMO_REQUIRE = {"ground": "pickup"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +81,8 @@ class Args:
     scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
+    # Stage I keeps demonstrations reaching this stage; None: RL_DEMO_REQUIRE's per scene.
+    rl_demo_require: Literal["pickup", "place", "align"] | None = None
     resume: bool = False  # continue killed trainer runs
     reuse: bool = False  # keep a run whose <runs>/<name>/result.json has the same config
     sweep: SweepConfig = SweepConfig()  # --stage sweep: counts x seeds, one program per learner
@@ -107,11 +114,13 @@ def quick(args: Args) -> Args:
 QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4)
 
 
-def collect(args: Args, scene: str, n: int, action_space: str, images: bool = False) -> pathlib.Path:
+def collect(args: Args, scene: str, n: int, action_space: str, images: bool = False,
+            require: str = "align") -> pathlib.Path:
     """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
-    name = f"{scene}{n}_{action_space}" + ("_images" if images else "")
+    name = f"{scene}{n}_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
     # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
-    cfg = CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images else CollectConfig()
+    cfg = (CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images
+           else CollectConfig(require=require))
     return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
                                                              action_space=action_space, collect=cfg))
 
@@ -127,7 +136,8 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
                   episode_steps=steps)
     # The demonstrations each row learns from, collected (or reused) only if a row needs them.
     spaces = {name: "ee_delta" if name == "mlp_ee" else "joint_delta" for name in names}
-    stores = {space: collect(args, scene, args.n_demos, space) for space in sorted(set(spaces.values()))}
+    require = args.rl_demo_require or RL_DEMO_REQUIRE.get(scene, "align")
+    stores = {space: collect(args, scene, args.n_demos, space, require=require) for space in sorted(set(spaces.values()))}
     lattice, ee = stores.get("joint_delta"), stores.get("ee_delta")
     # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
     # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
