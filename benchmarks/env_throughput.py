@@ -24,6 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import rollout
 
+from mjxbench import programs
 from mjxbench.envs import make
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.sharding import check_cpu_batch
@@ -50,15 +51,17 @@ def mjx_rate(env, batch: int, steps: int, n_dev: int):
         return jax.lax.scan(body, state, None, length=steps)[0].data.qpos
 
     sharding = NamedSharding(Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",)), PartitionSpec("batch"))
-    fn = jax.jit(run, in_shardings=sharding, out_shardings=sharding)
+    fn = programs.jit(run, name="env_throughput", identity=(env.identity, batch, steps),
+                      in_shardings=sharding, out_shardings=sharding)
     keys = jax.device_put(jax.random.split(jax.random.PRNGKey(0), batch), sharding)
     t0 = time.perf_counter()
     fn(keys).block_until_ready()
-    compile_s = time.perf_counter() - t0
+    first_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     fn(keys).block_until_ready()
     run_s = time.perf_counter() - t0
-    return batch * steps * env.task.n_substeps / run_s, compile_s
+    # What the first call pays beyond a steady one: tracing (or loading the stored program) and compiling.
+    return batch * steps * env.task.n_substeps / run_s, first_s - run_s
 
 
 def c_rate(env, batch: int, steps: int, threads: int):

@@ -1,6 +1,7 @@
 """The evaluator on policies whose answer is known, and its seeding / chunking / sharding contract."""
 
 import json
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -10,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mjxbench import programs
 from mjxbench.demos.expert import make_expert
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, rollout_keys
@@ -41,7 +43,8 @@ def four_behaviours(env):
         action = jnp.stack([a_exp, a_noop, a_rand, conditional])[params]
         return action, {**carry, "expert": c_exp}
 
-    return Policy(init, apply)
+    # This file's source in the identity: editing the policy here never reuses a stale program.
+    return Policy(init, apply, programs.fingerprint("four_behaviours", env.identity, pathlib.Path(__file__).read_text()))
 
 
 @pytest.fixture(scope="module")
@@ -99,12 +102,16 @@ def test_chunks_match_unsplit(env, evaluator):
 
 def test_early_stop_matches_full_length(env, evaluator):
     """Stopping once every rollout has finished changes no outcome: the expert's rollouts end
-    early, those of EXPERT_IF_RIGHT partly never (so the loop also runs to max_steps)."""
-    full = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=None))
+    early, those of EXPERT_IF_RIGHT partly never (so the loop also runs to max_steps). The
+    fixture's program goes through the stored (jax.export) path, this one through plain jit."""
+    full = Evaluator(env, evaluator.policy._replace(identity=None),
+                     EvalConfig(n_rollouts=N, seed=0, max_steps=STEPS, check_every=None))
     for mode in (EXPERT, EXPERT_IF_RIGHT):
         early = evaluator.outcomes(jnp.int32(mode))
         assert early["episode_length"].min() < STEPS
         _assert_same_outcomes(full.outcomes(jnp.int32(mode)), early, atol=0)
+    if programs.store_dir() is not None:
+        assert evaluator._run.last_source in ("exported", "stored")
 
 
 def _assert_same_outcomes(a, b, atol=1e-2):

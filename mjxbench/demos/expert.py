@@ -26,6 +26,7 @@ import numpy as np
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.rotations import quat_angle, quat_conj, quat_mul, quat_to_mat
 from mjxbench.policies import Policy
+from mjxbench.policies.core import identity_of
 from mjxbench.scenes.template import _euler_to_quat
 
 APPROACH, DESCEND, LIFT, PREPLACE, PLACE, RELEASE, RETREAT = range(7)
@@ -240,7 +241,7 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
             )
             return action.astype(jnp.int32), carry
 
-    return Policy(init=init, apply=apply)
+    return Policy(init=init, apply=apply, identity=identity_of("expert", env, cfg))
 
 
 def intended_action(carry, action: jax.Array) -> jax.Array:

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from mjxbench.demos.expert import ExpertConfig, make_expert
 from mjxbench.envs import controllers as ctl
 from mjxbench.policies import Policy
+from mjxbench.policies.core import identity_of
 
 MAX_DELAY = 16  # control steps (0.8 s at 20 Hz); the delay queue's static length
 
@@ -260,4 +261,4 @@ def make_operator(env, expert: ExpertConfig = ExpertConfig()) -> Policy:
             q_cmd = jnp.clip(q_cmd + table[action], env.joint_limits[:, 0], env.joint_limits[:, 1])
         return action, OperatorCarry(expert_carry, hands, q_cmd)
 
-    return Policy(init=init, apply=apply)
+    return Policy(init=init, apply=apply, identity=identity_of("operator", env, expert))

@@ -19,6 +19,7 @@ from mjxbench.envs._mjx import contacts, efc_force, mjx  # before brax, which im
 from brax.envs import base as brax_base  # noqa: E402
 from flax import struct  # noqa: E402
 
+from mjxbench import programs
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs import success
 from mjxbench.envs.rotations import mat_to_quat, quat_conj, quat_mul, quat_to_axis_angle, yaw_quat
@@ -117,6 +118,12 @@ class PanelEnv(brax_base.Env):
         self._data0 = mjx.put_data(m, d0)
         self._base_eq_data = jnp.asarray(m.eq_data)
         self._randomise_model = self.perturbation.friction_scale > 0 or self.perturbation.mass_scale > 0
+
+    @property
+    def identity(self) -> str:
+        """Everything this env's reset and step close over, for `mjxbench.programs`."""
+        return programs.fingerprint("PanelEnv", self.task, self.action_space, self.perturbation, self.controller,
+                                    self.episode_steps)
 
     # -- brax.envs.base.Env interface -------------------------------------------------------------
     @property

@@ -20,7 +20,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from mjxbench.envs.placements import check_purpose, placement_keys, stream
 from mjxbench.eval.stats import rate_with_ci
+from mjxbench import programs
 from mjxbench.policies import Policy
+from mjxbench.policies.core import env_identity
 from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding, check_cpu_batch
 
 STAGES = ("pickup", "place", "align")
@@ -172,7 +174,11 @@ class Evaluator:
         sharding = batch_sharding(n_dev)
         self.mesh = sharding.mesh
         self._replicated = NamedSharding(sharding.mesh, PartitionSpec())
-        self._run = jax.jit(batched, in_shardings=(self._replicated, sharding), out_shardings=sharding)
+        env_id = env_identity(env)
+        identity = None if env_id is None or policy.identity is None else (
+            env_id, policy.identity, self.max_steps, config.check_every)
+        self._run = programs.jit(batched, name="rollout", identity=identity,
+                                 in_shardings=(self._replicated, sharding), out_shardings=sharding)
         self.compile_seconds: float | None = None
 
     def outcomes(self, params) -> dict[str, np.ndarray]:

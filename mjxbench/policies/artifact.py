@@ -39,6 +39,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from mjxbench.policies.core import identity_of
+
 FORMAT = "mjxbench.policy/2"
 # Leaf-path renames that make an artifact of an earlier format read as the current one. Format 1
 # (the committed checkpoints/desk_{mlp,dqn,hrl}) stored the RL agents' normalisers as .mean/.std:
@@ -312,6 +314,8 @@ def load(path, env):
     fam = family_of(spec)
     check_env(spec, env)
     policy, like = fam.build(spec.config, env)
+    # The family's code and the artifact's config say everything the policy closes over.
+    policy = policy._replace(identity=identity_of("artifact", env, spec.family, spec.module, spec.config))
     params = read_params(spec, like)
     if fam.deploy is not None:
         params = fam.deploy(params, spec.config, env)

@@ -12,30 +12,49 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mjxbench import programs
+
 
 class Policy(NamedTuple):
     init: Callable[[Any, dict, jax.Array], Any]
     apply: Callable[[Any, dict, Any, jax.Array], tuple[jax.Array, Any]]
+    # What init/apply close over (kind, config, env), so programs running them can be stored and
+    # reused without tracing (`mjxbench.programs`); None when unknown, e.g. a user's own policy.
+    identity: str | None = None
 
 
-def stateless(fn: Callable[[Any, dict, jax.Array], jax.Array]) -> Policy:
+def stateless(fn: Callable[[Any, dict, jax.Array], jax.Array], identity: str | None = None) -> Policy:
     """Wrap `fn(params, obs, key) -> action` as a Policy."""
     return Policy(
         init=lambda params, obs, key: jnp.zeros(()),
         apply=lambda params, obs, carry, key: (fn(params, obs, key), carry),
+        identity=identity,
     )
 
 
+def env_identity(env) -> str | None:
+    """`env.identity` where the env's class defines one (a wrapper's delegated one would be wrong)."""
+    return env.identity if hasattr(type(env), "identity") else None
+
+
+def identity_of(kind: str, env, *config) -> str | None:
+    """A policy's identity from its kind, the env it was built for and its config."""
+    env_id = env_identity(env)
+    return None if env_id is None else programs.fingerprint(kind, env_id, *config)
+
+
 def random_policy(env) -> Policy:
+    identity = identity_of("random", env)
     if env.action_space == "joint_delta":
-        return stateless(lambda p, obs, key: jax.random.randint(key, (), 0, env.num_actions))
-    return stateless(lambda p, obs, key: jax.random.uniform(key, (7,), minval=-1.0, maxval=1.0))
+        return stateless(lambda p, obs, key: jax.random.randint(key, (), 0, env.num_actions), identity)
+    return stateless(lambda p, obs, key: jax.random.uniform(key, (7,), minval=-1.0, maxval=1.0), identity)
 
 
 def noop_policy(env) -> Policy:
+    identity = identity_of("noop", env)
     if env.action_space == "joint_delta":
-        return stateless(lambda p, obs, key: jnp.zeros((), jnp.int32))
-    return stateless(lambda p, obs, key: jnp.zeros(7).at[6].set(-1.0))
+        return stateless(lambda p, obs, key: jnp.zeros((), jnp.int32), identity)
+    return stateless(lambda p, obs, key: jnp.zeros(7).at[6].set(-1.0), identity)
 
 
 def switch_policy(*policies: Policy) -> Policy:
@@ -64,4 +83,5 @@ def switch_policy(*policies: Policy) -> Policy:
 
         return jax.lax.switch(index, [branch(i) for i in range(len(policies))], carry)
 
-    return Policy(init, apply)
+    ids = [p.identity for p in policies]
+    return Policy(init, apply, None if None in ids else programs.fingerprint("switch", ids))

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 
 from mjxbench.learn import state as ckpt
 from mjxbench.policies import Policy
+from mjxbench.policies.core import env_identity
+from mjxbench.programs import fingerprint
 from mjxbench.policies.artifact import Family, register_family
 from mjxbench.policies.artifact import META_FILE as ARTIFACT_META
 from mjxbench.policies.artifact import read_params, read_spec
@@ -65,6 +67,12 @@ class VisionEnv:
             "agent": make_renderer(env.mj_model, "agentview", image_size, image_size),
             "wrist": make_renderer(env.mj_model, "wrist", wrist_size, wrist_size),
         }
+
+    @property
+    def identity(self) -> str | None:
+        """The wrapped env's identity with what the renderers add (`mjxbench.programs`)."""
+        inner = env_identity(self.env)
+        return None if inner is None else fingerprint("VisionEnv", inner, self.image_size, self.wrist_size)
 
     def __getattr__(self, name):
         # Only reached for attributes VisionEnv lacks: task, action_space, episode_steps, ...
