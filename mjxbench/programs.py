@@ -30,12 +30,13 @@ import pathlib
 import tempfile
 import warnings
 from collections.abc import Callable
-from importlib import metadata
 from typing import Any
 
 import jax
 import numpy as np
 from jax import export
+
+from mjxbench.provenance import distribution_versions
 
 # Libraries whose code is traced into programs: another version can trace another program.
 # The frozen VLA weights come from packages too.
@@ -77,16 +78,6 @@ def source_fingerprint() -> str:
     return digest.hexdigest()
 
 
-def _versions() -> dict[str, str | None]:
-    out = {}
-    for name in TRACED_PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def store_dir() -> pathlib.Path | None:
     """Where exported programs live: beside the persistent compilation cache, or None when it is off."""
     cache = jax.config.jax_compilation_cache_dir
@@ -101,7 +92,7 @@ def _signature(args) -> str:
 
 def program_key(name: str, identity: Any, args, jit_kwargs: dict) -> str:
     return fingerprint(name, identity, _signature(args), repr(sorted(jit_kwargs.items())), source_fingerprint(),
-                       _versions(), jax.default_backend(), jax.device_count())
+                       distribution_versions(TRACED_PACKAGES), jax.default_backend(), jax.device_count())
 
 
 def _leaf_shardings(in_shardings, args):

@@ -81,15 +81,20 @@ def git_revision(path: str | os.PathLike | None = None) -> str:
     return rev + ("-dirty" if dirty else "")
 
 
-def package_versions() -> dict:
-    """Python and `VERSIONED_DISTRIBUTIONS` versions from installed metadata; None if absent."""
-    versions = {"python": platform.python_version()}
-    for dist in VERSIONED_DISTRIBUTIONS:
+def distribution_versions(names) -> dict[str, str | None]:
+    """Installed versions of the distributions `names`; None for one that is absent."""
+    versions = {}
+    for dist in names:
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             versions[dist] = None
     return versions
+
+
+def package_versions() -> dict:
+    """Python and `VERSIONED_DISTRIBUTIONS` versions from installed metadata; None if absent."""
+    return {"python": platform.python_version(), **distribution_versions(VERSIONED_DISTRIBUTIONS)}
 
 
 def platform_info() -> dict:

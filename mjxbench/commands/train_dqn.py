@@ -26,7 +26,7 @@ from mjxbench.learn.loop import run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
-from mjxbench.eval.report import format_rate
+from mjxbench.eval.report import format_rate, print_training_summary
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
@@ -171,13 +171,7 @@ def main(args: Args) -> dict:
         **provenance(args),
     )
     path = write_result_json(args.out / "result.json", result)
-    print(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):")
-    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}  "
-          f"(random policy: pickup {format_rate(random_result['pickup'])})")
-    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
-    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
-          f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
-          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
-    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
-    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
+    print_training_summary(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):", result, "TD loss",
+                           {"result": path, "curves": args.out / "curves.png", "artifact": policy_path},
+                           f"  (random policy: pickup {format_rate(random_result['pickup'])})")
     return result

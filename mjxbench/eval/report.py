@@ -457,3 +457,19 @@ def format_rate(block: Mapping[str, Any]) -> str:
     """'72% [58, 82]' from an evaluator stage block {"rate", "ci"}."""
     lo, hi = block["ci"]
     return f"{100 * block['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+
+def print_training_summary(title: str, result: Mapping[str, Any], loss_name: str, paths: Mapping[str, Any],
+                           baseline: str = "") -> None:
+    """What train_mlp.py / train_dqn.py print at the end: the Table 1 quantities of `result`."""
+    fixed, overfit = result["fixed"], result["overfit_detail"]
+    print(title)
+    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}"
+          f"{baseline}")
+    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
+    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
+          f"{'yes' if overfit['overfit'] else 'no'} ({loss_name} train {overfit['final_train_loss']:.3g}, "
+          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
+    print(f"  trained in {result['train_seconds']:.0f}s, total {result['wall_seconds']:.0f}s; wrote {paths['result']} and {paths['curves']}")
+    print(f"  policy artifact: {paths['artifact']}  (python experiments/evaluate.py --policy {paths['artifact']})")
