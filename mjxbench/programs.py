@@ -102,7 +102,10 @@ def _leaf_shardings(in_shardings, args):
     out = []
     for sharding, arg in zip(in_shardings, args, strict=True):
         n = len(jax.tree_util.tree_leaves(arg))
-        out += [sharding] * n if isinstance(sharding, jax.sharding.Sharding) else jax.tree_util.tree_leaves(sharding)
+        if sharding is None or isinstance(sharding, jax.sharding.Sharding):
+            out += [sharding] * n
+        else:
+            out += jax.tree_util.tree_leaves(sharding)
     return tuple(out)
 
 
@@ -155,7 +158,11 @@ class ExportedJit:
             directory.mkdir(parents=True, exist_ok=True)
             # Written whole, then renamed: parallel test workers never read half a file.
             with tempfile.NamedTemporaryFile(dir=directory, delete=False, suffix=".tmp") as f:
-                f.write(blob)
+                try:
+                    f.write(blob)
+                except BaseException:
+                    os.unlink(f.name)
+                    raise
             os.replace(f.name, path)
         except (OSError, ValueError) as e:  # a full disk, or outputs of a type export cannot name
             warnings.warn(f"could not store the exported program {path.name} ({e}); the next run traces it again.",

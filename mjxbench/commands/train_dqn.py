@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, q_policy, run_keys, select_alpha
+from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, run_keys, select_alpha
 from mjxbench.agents.hrl import HRLConfig, make_hrl
 from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
@@ -136,7 +136,7 @@ def main(args: Args) -> dict:
                        "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
                       title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
 
-    policy = q_policy(env, trainer.net, trainer.encoder)
+    policy, _ = artifact.build(args.agent, artifact_cfg, env)
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
     evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
     result = evaluate_pooled(evaluator, per_run)

@@ -14,7 +14,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents.mlp_bc import BCConfig, artifact_config, bc_policy, make_bc, overfit_signal, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, artifact_config, make_bc, overfit_signal, seed_keys
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
 from mjxbench.learn.loop import run_resumable
@@ -95,7 +95,7 @@ def main(args: Args) -> dict:
 
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
     env = make(args.scene, action_space=action_space, perturbation=args.perturbation, episode_steps=args.episode_steps)
-    policy = bc_policy(env, problem.model, args.deadband)
+    policy, _ = artifact.build("mlp", artifact_cfg, env)
     result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
     fixed_env = make(args.scene, action_space=action_space, perturbation="none", episode_steps=args.episode_steps)
     fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)

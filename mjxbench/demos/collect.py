@@ -19,12 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjxbench import programs
 from mjxbench.demos.dataset import Episode
 from mjxbench.demos.expert import intended_action, make_expert
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.placements import check_purpose, stream
 from mjxbench.envs.rotations import quat_conj, quat_mul, quat_to_axis_angle
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
+from mjxbench.policies.core import env_identity
 from mjxbench.sharding import batch_sharding, check_cpu_batch, devices_for
 
 
@@ -96,7 +98,11 @@ class Collector:
         # Rollouts are split across local devices (both CPU cores) when they divide the batch.
         check_cpu_batch(config.batch_size, devices_for(config.batch_size), "CollectConfig.batch_size")
         sharding = batch_sharding(devices_for(config.batch_size))
-        self._run = jax.jit(rollout, in_shardings=(None, sharding), out_shardings=sharding)
+        env_id = env_identity(env)
+        identity = None if env_id is None or self.policy.identity is None else (
+            env_id, self.policy.identity, self.max_steps, config.image_size, config.wrist_size)
+        self._run = programs.jit(rollout, name="collect", identity=identity, in_shardings=(None, sharding),
+                                 out_shardings=sharding)
 
     def batch(self, start: int) -> list[tuple[int, Episode | None]]:
         """Rollouts start .. start+batch_size-1 as (index, episode or None when it failed `require`)."""

@@ -308,14 +308,27 @@ def read_params(spec: ArtifactSpec, like):
     return jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in leaves])
 
 
+def build(family: str, config: Mapping, env, module: str | None = None):
+    """-> (Policy, params template) of a `family` policy with `config` on `env`, as `load` rebuilds it.
+
+    The family's code and the config (in the JSON form an artifact stores) are everything the
+    policy closes over, so they are its identity: a trainer's own evaluation and a later
+    `evaluate.py --policy` of its artifact run one stored program (`mjxbench.programs`).
+    """
+    from mjxbench.provenance import to_json_safe
+
+    fam = _family(family, module)
+    config = json.loads(json.dumps(to_json_safe(dict(config), "artifact config")))
+    policy, like = fam.build(config, env)
+    return policy._replace(identity=identity_of("artifact", env, fam.name, fam.build.__module__, config)), like
+
+
 def load(path, env):
     """-> (Policy, params) of the artifact at `path` for `env`; the single entry for every family."""
     spec = read_spec(path)
     fam = family_of(spec)
     check_env(spec, env)
-    policy, like = fam.build(spec.config, env)
-    # The family's code and the artifact's config say everything the policy closes over.
-    policy = policy._replace(identity=identity_of("artifact", env, spec.family, spec.module, spec.config))
+    policy, like = build(spec.family, spec.config, env, spec.module)
     params = read_params(spec, like)
     if fam.deploy is not None:
         params = fam.deploy(params, spec.config, env)
