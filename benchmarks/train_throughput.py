@@ -68,9 +68,10 @@ def main(args: Args) -> list[dict]:
         init_s = time.perf_counter() - t0
         offline = jax.jit(jax.vmap(trainer.offline, in_axes=(0, None, None)))
         online = jax.jit(jax.vmap(trainer.online, in_axes=(0, None, None)))
-        demo, val = trainer.demo, trainer.val
-        state, off_first, off_s = timed(lambda s, f=offline, d=demo, v=val: f(s, d, v), state, args.repeats)
-        state, on_first, on_s = timed(lambda s, f=online, d=demo, v=val: f(s, d, v), state, args.repeats)
+        # The trainer's transitions, not the demonstration steps `val` the next setting's trainer is built from.
+        demo_t, val_t = trainer.demo, trainer.val
+        state, off_first, off_s = timed(lambda s, f=offline, d=demo_t, v=val_t: f(s, d, v), state, args.repeats)
+        state, on_first, on_s = timed(lambda s, f=online, d=demo_t, v=val_t: f(s, d, v), state, args.repeats)
         row = {
             "num_envs": n_env,
             "seeds": args.seeds,
