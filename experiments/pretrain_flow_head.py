@@ -146,7 +146,7 @@ def stage_pretrain(args: Args) -> pathlib.Path:
             **{f"train.{k}": v for k, v in dataclasses.asdict(args.pretrain).items()}}
     head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data, args.demo_seed)
     policy_meta = {"scene": args.scene, "image_size": args.image_size, "wrist_size": args.image_size,
-                   "backbone": args.data.backbone, "replan_every": replan_every(args),
+                   "backbone": args.data.backbone, "replan_every": replan_every(args), "lockstep": True,
                    "instruction": get_task(args.scene).instruction, "pretrained_on": "generated task corpus",
                    "held_out": ["desk", "ground"], "corpus_tasks": len(stores), "corpus_episodes": frames.n_episodes,
                    "corpus_frames": len(frames), "train_steps": args.pretrain.steps, **_summary(trained),
@@ -161,7 +161,8 @@ def stage_pretrain(args: Args) -> pathlib.Path:
 
 def eval_setup(args: Args, variant):
     """(VisionEnv of the scene, the chunked policy, the params every head shares: backbone, instruction)."""
-    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size)
+    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size,
+                    render_every=replan_every(args))
     policy = make_vla_policy(variant, replan_every(args), args.data.backbone,
                              {"agent": args.image_size, "wrist": args.image_size})
     shared = vla_params(None, env.task.instruction, args.data.backbone)
@@ -194,9 +195,12 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     base_head, base_meta = None, {}
     if args.evaluate or set(args.methods) - {"scratch"}:
         restored, base_head, base_meta = restore_policy(pretrained, expect_variant=args.variant)
-        if restored.config != variant.config:
-            raise ValueError(f"{pretrained} holds a head of config {restored.config}, this run builds "
-                             f"{variant.config}; pass the --horizon it was pretrained with")
+        if restored.config.horizon != variant.config.horizon:
+            raise ValueError(f"{pretrained} holds a head with a {restored.config.horizon}-step chunk, this run builds "
+                             f"{variant.config.horizon}; pass the --horizon it was pretrained with")
+        # Heads from scratch take the pretrained head's form too (e.g. a pi05 stored before subtask text),
+        # so every row of the comparison is the same head.
+        variant = restored
     n_max = args.collect_demos
     if max(args.n_demos) > n_max:
         raise ValueError(f"--n-demos {args.n_demos} asks for more than --collect-demos {n_max} demonstrations")

@@ -1,5 +1,8 @@
 """Flow-matching head, the three VLA variants and the receding-horizon policy (CPU, tiny sizes)."""
 
+import dataclasses
+import json
+
 import mjxbench  # noqa: F401  (XLA flags before JAX starts)
 
 import jax
@@ -19,7 +22,12 @@ from mjxbench.vla.flow_head import (
     sample_actions,
     sample_time,
 )
+from mjxbench.vla.data import SUBTASKS
+from mjxbench.vla.policy import variant_from_spec, variant_spec
+from mjxbench.vla.reasoning import decode_subtask, predict_subtask, subtask_vocabulary
+from mjxbench.vla.text import load_minilm
 from mjxbench.vla.variants import (
+    VARIANT_NAMES,
     TokenActionHead,
     action_to_tokens,
     make_chunked_policy,
@@ -267,32 +275,123 @@ def test_openvla_learns_a_deterministic_action_and_argmax_decodes_it():
     np.testing.assert_allclose(chunk, test["actions"], atol=1.0 / v.num_bins + 1e-6)
 
 
-def test_pi05_phase_head_learns_a_separable_phase_and_acts_on_it():
-    v = make_variant("pi05", num_phases=3, **TINY)
-    phase_value = np.array([-0.5, 0.0, 0.5], np.float32)
+PHASE_VALUE = np.array([-0.5, 0.0, 0.5], np.float32)
 
-    def data(rng, n):
-        phase = rng.integers(0, 3, n)
-        cond = zero_cond(v.config, n)
-        # The phase is readable from proprioception only (e.g. "is the panel attached").
-        cond["state"][:, 0] = phase - 1.0 + 0.1 * rng.normal(size=n)
-        cond["phase"] = phase.astype(np.int32)
-        noise = 0.02 * rng.normal(size=(n, 4, 2))
-        return {"cond": cond, "actions": (phase_value[phase][:, None, None] + noise).astype(np.float32)}
 
-    train = data(np.random.default_rng(8), 2048)
-    params, losses = fit(v.loss, v.init(jax.random.key(0)), train, 400, 3e-3, jax.random.key(1))
-    assert losses[-20:].mean() < 0.3 * losses[:20].mean()
-    test = data(np.random.default_rng(9), 256)
+def separable_phase_data(cfg, rng, n):
+    """Three phases readable from proprioception only (e.g. "is the panel attached"), each with its
+    own constant chunk."""
+    phase = rng.integers(0, 3, n)
+    cond = zero_cond(cfg, n)
+    cond["state"][:, 0] = phase - 1.0 + 0.1 * rng.normal(size=n)
+    cond["phase"] = phase.astype(np.int32)
+    noise = 0.02 * rng.normal(size=(n, 4, 2))
+    return {"cond": cond, "actions": (PHASE_VALUE[phase][:, None, None] + noise).astype(np.float32)}
+
+
+def assert_chunks_follow_the_phase(v, params, test):
+    """The chunk follows the phase the head itself inferred ("phase" is withheld)."""
     phase = test["cond"]["phase"]
-    logits = jax.jit(predict_phase, static_argnums=1)(params, v.config, test["cond"])
-    assert np.mean(np.argmax(logits, -1) == phase) > 0.95
-    # The chunk follows the phase the head itself predicted ("phase" is withheld).
     infer_cond = {k: x for k, x in test["cond"].items() if k != "phase"}
     chunk_mean = np.asarray(jax.jit(v.predict_chunk)(params, infer_cond, jax.random.key(8)).mean((1, 2)))
-    assert np.mean(np.abs(chunk_mean - phase_value[phase]) < 0.1) > 0.95
+    assert np.mean(np.abs(chunk_mean - PHASE_VALUE[phase]) < 0.1) > 0.95
     for p in range(3):
-        assert abs(chunk_mean[phase == p].mean() - phase_value[p]) < 0.05
+        assert abs(chunk_mean[phase == p].mean() - PHASE_VALUE[p]) < 0.05
+
+
+def test_pi05_phase_classifier_head_learns_a_separable_phase_and_acts_on_it():
+    v = make_variant("pi05", num_phases=3, subtasks=(), knowledge_insulation=False, **TINY)  # the stored form
+    assert not v.config.subtasks and "phase_out" in jax.eval_shape(v.init, jax.random.key(0))
+    train = separable_phase_data(v.config, np.random.default_rng(8), 2048)
+    params, losses = fit(v.loss, v.init(jax.random.key(0)), train, 400, 3e-3, jax.random.key(1))
+    assert losses[-20:].mean() < 0.3 * losses[:20].mean()
+    test = separable_phase_data(v.config, np.random.default_rng(9), 256)
+    logits = jax.jit(predict_phase, static_argnums=1)(params, v.config, test["cond"])
+    assert np.mean(np.argmax(logits, -1) == test["cond"]["phase"]) > 0.95
+    assert_chunks_follow_the_phase(v, params, test)
+
+
+SUBTASKS3 = SUBTASKS[:3]
+
+
+def test_subtask_texts_are_spelled_in_the_minilm_vocabulary():
+    vocab = subtask_vocabulary(SUBTASKS3)
+    tokenizer = load_minilm().tokenizer
+    for row, text in enumerate(SUBTASKS3):
+        spelled = tokenizer.encode(text).ids  # [CLS] words [SEP]
+        full = np.concatenate([vocab["inputs"][row, :1], vocab["targets"][row]])
+        assert vocab["ids"][full][: len(spelled)].tolist() == spelled
+        assert not vocab["ids"][full][len(spelled):].any()  # [PAD] after [SEP]
+        np.testing.assert_array_equal(vocab["inputs"][row, 1:], vocab["targets"][row, :-1])  # shifted by one
+    words = np.asarray(load_minilm().variables["params"]["word"]["embedding"])
+    np.testing.assert_array_equal(vocab["embed"], words[vocab["ids"]])
+    cfg = make_variant("pi05", num_phases=3, subtasks=SUBTASKS3, **TINY).config
+    assert decode_subtask(cfg, vocab["inputs"]) == list(SUBTASKS3)
+
+
+@pytest.fixture(scope="module")
+def pi05_batch():
+    v = make_variant("pi05", num_phases=3, subtasks=SUBTASKS3, **TINY)
+    return v, separable_phase_data(v.config, np.random.default_rng(10), 16)
+
+
+@pytest.mark.parametrize("insulated", [True, False])
+def test_pi05_knowledge_insulation_keeps_the_flow_gradient_out_of_the_trunk(pi05_batch, insulated):
+    base, batch = pi05_batch
+    v = make_variant("pi05", num_phases=3, subtasks=SUBTASKS3, knowledge_insulation=insulated, **TINY)
+    assert v.config.subtasks == SUBTASKS3 and v.config.knowledge_insulation == insulated
+    params = v.init(jax.random.key(0))
+    norms = {}
+    for term in ("flow_mse", "subtask_ce"):
+        grads = jax.grad(lambda p, t=term: v.loss(p, batch, jax.random.key(1))[1][t])(params)
+        norms[term] = {name: float(optax.tree.norm(g)) for name, g in grads.items()}
+    # The shared trunk: the observation encoder, the subtask token embedding and the transformer.
+    trunk = ("encoder", "subtask_in", "subtask_pos", "trunk")
+    expert = ("action_in", "action_time_in", "action_time_out", "action_pos", "expert", "action_out")
+    assert set(trunk + expert + ("subtask_out", "subtask_bias")) == set(params)
+    assert all(norms["subtask_ce"][name] > 0 for name in trunk)
+    assert all(norms["subtask_ce"][name] == 0 for name in expert)  # the trunk never reads the expert
+    assert all(norms["flow_mse"][name] > 0 for name in expert)
+    if insulated:
+        assert all(norms["flow_mse"][name] == 0 for name in trunk), norms["flow_mse"]
+    else:  # without insulation the same gradient does reach the trunk: the assertion above can fail
+        assert all(norms["flow_mse"][name] > 0 for name in trunk)
+
+
+def test_pi05_reasons_in_text_then_acts_on_it():
+    v = make_variant("pi05", num_phases=3, subtasks=SUBTASKS3, **TINY)
+    train = separable_phase_data(v.config, np.random.default_rng(8), 2048)
+    params, losses = fit(v.loss, v.init(jax.random.key(0)), train, 400, 3e-3, jax.random.key(1))
+    assert losses[-20:].mean() < 0.3 * losses[:20].mean()
+    test = separable_phase_data(v.config, np.random.default_rng(9), 256)
+    phase = test["cond"]["phase"]
+    infer_cond = {k: x for k, x in test["cond"].items() if k != "phase"}
+    tokens, decoded_phase = jax.jit(predict_subtask, static_argnums=1)(params, v.config, infer_cond)
+    assert np.mean(np.asarray(decoded_phase) == phase) > 0.95
+    texts = decode_subtask(v.config, tokens)
+    assert np.mean([t == SUBTASKS3[p] for t, p in zip(texts, phase, strict=True)]) > 0.95
+    assert_chunks_follow_the_phase(v, params, test)
+
+
+def test_stored_configs_without_the_new_fields_restore_as_they_were_trained():
+    # A pi05 written before subtask text existed: its config has no subtasks / knowledge_insulation.
+    old = {k: val for k, val in dataclasses.asdict(make_variant("pi05", subtasks=(), knowledge_insulation=False).config)
+           .items() if k not in ("subtasks", "knowledge_insulation")}
+    restored = variant_from_spec({"name": "pi05", "config": old})
+    assert restored.config.num_phases == 5 and not restored.config.subtasks and not restored.config.knowledge_insulation
+    assert "phase_out" in jax.eval_shape(restored.init, jax.random.key(0))  # the phase classifier it was trained with
+    # Today's pi05 round-trips through JSON (its subtask texts come back as a list).
+    for name in VARIANT_NAMES:
+        v = make_variant(name)
+        again = variant_from_spec(json.loads(json.dumps(variant_spec(v))))
+        assert type(again) is type(v) and again.config == v.config
+    assert make_variant("pi05").config.subtasks == SUBTASKS and make_variant("pi05").config.knowledge_insulation
+    with pytest.raises(ValueError, match="subtasks has 5 texts but num_phases=3"):
+        make_variant("pi05", num_phases=3)
+    with pytest.raises(ValueError, match="knowledge_insulation needs subtasks"):
+        make_variant("pi05", subtasks=())
+    with pytest.raises(ValueError, match="subtasks=.*changes what the variant is"):
+        make_variant("pi0", subtasks=SUBTASKS)
 
 
 def test_chunked_policy_replans_exactly_every_k_steps_under_scan():

@@ -84,6 +84,7 @@ def trained(tmp_path_factory, frames, variant):
         "wrist_size": SIZE,
         "backbone": "efficientnet_lite0",
         "replan_every": 4,
+        "lockstep": True,
     }
     save_policy(policy_dir, CFG.steps, variant, head, meta)
     return {"result": result, "head": head, "batch": batch, "train_dir": directory, "policy_dir": policy_dir}
@@ -169,8 +170,17 @@ def test_policy_runs_in_the_evaluator(trained, env, tmp_path):
     policy, params = artifact.load(path, vision_env)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(direct), strict=True):
         np.testing.assert_array_equal(a, b)
-    result = Evaluator(vision_env, policy, EvalConfig(n_rollouts=2, max_steps=30)).evaluate(params)
+    # The artifact's env renders only when the policy replans (replan_every 4): the rollouts of rendering
+    # every step, up to float rounding (another program: XLA rounds the physics differently).
+    assert vision_env.render_every == 4
+    config = EvalConfig(n_rollouts=2, max_steps=30)
+    result = Evaluator(vision_env, policy, config).evaluate(params)
     assert result["n_rollouts"] == 2 and 0 <= result["pickup"]["rate"] <= 1
+    every_step = Evaluator(VisionEnv(env, SIZE), policy, config).evaluate(params)
+    for key in ("pickup", "place", "align", "episode_length"):
+        assert every_step["per_rollout"][key] == result["per_rollout"][key]
+    np.testing.assert_allclose(every_step["per_rollout"]["final_distance"], result["per_rollout"]["final_distance"],
+                               atol=1e-3)
     assert all(0 < n <= 30 for n in result["per_rollout"]["episode_length"])
     assert all(np.isfinite(result["per_rollout"]["final_distance"]))
 

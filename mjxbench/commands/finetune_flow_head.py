@@ -197,6 +197,7 @@ def main(args: Args) -> dict:
         "wrist_size": sizes["wrist"],
         "backbone": args.data.backbone,
         "replan_every": replan_every,
+        "lockstep": True,  # evaluated with lockstep replanning and rendering (policy.lockstep)
         "instruction": ds.instructions[0],
         "n_demos": n_demos,
         "train_steps": args.train.steps,
@@ -207,7 +208,9 @@ def main(args: Args) -> dict:
     save_policy(args.out / POLICY_DIR, args.train.steps, variant, head, policy_meta)
     artifact_path = export_artifact(args.out / POLICY_DIR, args.out / ARTIFACT_DIR)
     panels = {"loss": ["train_loss", "val_loss"]}
-    if variant.config.num_phases:
+    if variant.config.subtasks:
+        panels["flow / subtask"] = ["train_flow_mse", "train_subtask_ce", "val_subtask_acc"]
+    elif variant.config.num_phases:
         panels["flow / phase"] = ["train_flow_mse", "train_phase_ce", "val_phase_acc"]
     elif variant.name == "openvla":
         panels["token accuracy"] = ["train_token_acc", "val_token_acc"]
@@ -218,9 +221,8 @@ def main(args: Args) -> dict:
         title=f"{LABELS[variant.name]} on {args.scene}: {n_demos} demos, {args.train.steps_per_chunk} steps per chunk",
     )
 
-    env = VisionEnv(
-        make(args.scene, action_space="ee_delta", perturbation=args.perturbation), sizes["agent"], sizes["wrist"]
-    )
+    env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation=args.perturbation), sizes["agent"],
+                    sizes["wrist"], render_every=replan_every)
     policy = make_vla_policy(variant, replan_every, args.data.backbone, sizes)
     params = vla_params(head, env.task.instruction, args.data.backbone)
     latency = chunk_latency(policy, params, jax.jit(env.reset)(jax.random.PRNGKey(0)).obs, args.latency_calls)

@@ -43,6 +43,14 @@ CAMERAS = ("agent", "wrist")
 # The heads' conditioning keys of each camera's features.
 CAMERA_KEYS = {"agent": "agent_image", "wrist": "wrist_image"}
 PHASE_NAMES = ("reach", "lift", "transport", "place", "release")
+# What pi0.5 says it is doing in each phase (the text its trunk decodes, FlowHeadConfig.subtasks).
+SUBTASKS = (
+    "reach for the panel",
+    "pick up the panel",
+    "carry the panel to the fixture",
+    "lower the panel onto the fixture",
+    "release the panel and retreat",
+)
 ACTION_DIM = 7
 # Cup position (3), orientation as the first two columns of its rotation matrix (6) and the
 # suction command (1). The quaternion is no input: the cup points down, where w ~ 0 and the

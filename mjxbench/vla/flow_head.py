@@ -62,7 +62,14 @@ class FlowHeadConfig:
     state_dim: int = 9  # proprioception: panel_env obs "ee" (7) + "suction" (2)
     use_wrist: bool = True
     num_phases: int = 0  # > 0: phase classifier + phase-conditioned chunk (pi0.5 style)
-    phase_loss_weight: float = 1.0
+    phase_loss_weight: float = 1.0  # weight of the phase (or subtask-token) cross-entropy
+    # One text per phase: pi0.5's "reason then act" as text (``mjxbench.vla.reasoning``): the trunk
+    # decodes the subtask as text-encoder vocabulary tokens, a separate action expert reads it.
+    # Empty (the default, and what configs stored before it existed mean): the phase classifier.
+    subtasks: tuple[str, ...] = ()
+    # With subtasks: the action expert's gradient is stopped at the trunk's features (pi0.5's
+    # knowledge insulation), so only the subtask-token loss trains the trunk.
+    knowledge_insulation: bool = False
     width: int = 128
     depth: int = 4
     num_heads: int = 4
@@ -94,6 +101,21 @@ class FlowHeadConfig:
             raise ValueError(f"FlowHeadConfig.num_phases={self.num_phases}: use 0 (no phase head) or >= 2.")
         if self.phase_loss_weight < 0:
             raise ValueError(f"FlowHeadConfig.phase_loss_weight={self.phase_loss_weight}: must be >= 0.")
+        # A stored config comes back from JSON with a list; the frozen config compares as a tuple.
+        object.__setattr__(self, "subtasks", tuple(self.subtasks))
+        if self.subtasks and len(self.subtasks) != self.num_phases:
+            raise ValueError(
+                f"FlowHeadConfig.subtasks has {len(self.subtasks)} texts but num_phases={self.num_phases}: "
+                "give one subtask text per phase."
+            )
+        bad = [t for t in self.subtasks if not isinstance(t, str) or not t.strip()]
+        if bad:
+            raise ValueError(f"FlowHeadConfig.subtasks must be non-empty strings, got {bad!r}.")
+        if self.knowledge_insulation and not self.subtasks:
+            raise ValueError(
+                "FlowHeadConfig.knowledge_insulation needs subtasks: without the subtask-token loss "
+                "nothing would train the insulated trunk."
+            )
 
     @property
     def feature_dims(self) -> dict[str, int]:
@@ -198,6 +220,22 @@ class ObservationEncoder(nn.Module):
         return jnp.stack(tokens, axis=-2)
 
 
+def action_velocity(head: nn.Module, transformer: Transformer, ctx, x_t, t):
+    """pi0's action side: noisy chunk + time through an MLP, then ``transformer`` over ``[ctx | chunk]``.
+
+    ``head`` owns the submodules action_in, action_time_in, action_time_out, action_out and the
+    parameter action_pos (FlowHead runs this on its one trunk, the reasoning head on its expert).
+    """
+    c = head.cfg
+    time_emb = jnp.broadcast_to(posemb_sincos(t, c.width)[..., None, :], (*x_t.shape[:-1], c.width))
+    a = head.action_in(x_t)
+    a = head.action_time_out(nn.swish(head.action_time_in(jnp.concatenate([a, time_emb], -1))))
+    a = a + head.action_pos
+    num_ctx = ctx.shape[-2]
+    out = transformer(jnp.concatenate([ctx, a], axis=-2), prefix_mask(num_ctx, c.horizon, False))
+    return head.action_out(out[..., num_ctx:, :])
+
+
 class FlowHead(nn.Module):
     """Velocity field v(x_t, t | cond) and, with ``num_phases``, a phase classifier."""
 
@@ -231,14 +269,7 @@ class FlowHead(nn.Module):
         return jnp.concatenate([obs_tokens, self.phase_embed(phase)[..., None, :]], axis=-2)
 
     def velocity(self, ctx, x_t, t):
-        c = self.cfg
-        time_emb = jnp.broadcast_to(posemb_sincos(t, c.width)[..., None, :], (*x_t.shape[:-1], c.width))
-        a = self.action_in(x_t)
-        a = self.action_time_out(nn.swish(self.action_time_in(jnp.concatenate([a, time_emb], -1))))
-        a = a + self.action_pos
-        num_ctx = ctx.shape[-2]
-        out = self.trunk(jnp.concatenate([ctx, a], axis=-2), prefix_mask(num_ctx, c.horizon, False))
-        return self.action_out(out[..., num_ctx:, :])
+        return action_velocity(self, self.trunk, ctx, x_t, t)
 
     def __call__(self, cond, x_t, t):
         obs = self.encode(cond)
@@ -272,6 +303,15 @@ def _check_actions(cfg: FlowHeadConfig, actions: jax.Array, batch_shape: tuple[i
         )
 
 
+def flow_pair(actions: jax.Array, batch_shape: tuple[int, ...], key: jax.Array):
+    """(x_t, t, target velocity) of a flow-matching training example (openpi's pi0 convention)."""
+    noise_key, time_key = jax.random.split(key)
+    noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
+    t = sample_time(time_key, batch_shape)
+    x_t = t[..., None, None] * noise + (1 - t[..., None, None]) * actions
+    return x_t, t, noise - actions
+
+
 def flow_matching_loss(
     params: Params, cfg: FlowHeadConfig, batch: Mapping[str, Any], key: jax.Array
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -288,11 +328,7 @@ def flow_matching_loss(
             f"num_phases={cfg.num_phases}: training needs integer phase labels in "
             "batch['cond']['phase'] (shape = batch shape)."
         )
-    noise_key, time_key = jax.random.split(key)
-    noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
-    t = sample_time(time_key, batch_shape)
-    x_t = t[..., None, None] * noise + (1 - t[..., None, None]) * actions
-    target = noise - actions
+    x_t, t, target = flow_pair(actions, batch_shape, key)
 
     model = FlowHead(cfg)
     variables = {"params": params}
@@ -326,6 +362,13 @@ def predict_phase(params: Params, cfg: FlowHeadConfig, cond: Mapping[str, jax.Ar
     return model.apply({"params": params}, obs, method=FlowHead.phase_logits)
 
 
+def euler_steps(cfg: FlowHeadConfig, num_steps: int | None) -> int:
+    steps = cfg.num_steps if num_steps is None else num_steps
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"num_steps={steps!r}: must be a positive int.")
+    return steps
+
+
 def sample_actions(
     params: Params,
     cfg: FlowHeadConfig,
@@ -338,9 +381,7 @@ def sample_actions(
     Returns ``(*batch_shape, horizon, action_dim)`` normalised actions. With phases, the phase
     token is ``cond["phase"]`` when given, else the classifier's argmax.
     """
-    steps = cfg.num_steps if num_steps is None else num_steps
-    if not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"num_steps={steps!r}: must be a positive int.")
+    steps = euler_steps(cfg, num_steps)
     batch_shape = check_cond(cfg, cond)
     model = FlowHead(cfg)
     variables = {"params": params}
@@ -353,11 +394,17 @@ def sample_actions(
             logits = model.apply(variables, obs, method=FlowHead.phase_logits)
             phase = jnp.argmax(logits, -1)
     ctx = model.apply(variables, obs, phase, method=FlowHead.context)
+    return integrate(lambda x, t: model.apply(variables, ctx, x, t, method=FlowHead.velocity), cfg, batch_shape, key,
+                     steps)
+
+
+def integrate(velocity, cfg: FlowHeadConfig, batch_shape: tuple[int, ...], key: jax.Array, steps: int) -> jax.Array:
+    """Euler steps ``dt = -1/steps`` of ``velocity(x, t)`` from noise at t=1 to a chunk at t=0."""
     dt = -1.0 / steps
 
     def euler(i, x):
         t = jnp.full(batch_shape, 1.0 + i * dt)
-        return x + dt * model.apply(variables, ctx, x, t, method=FlowHead.velocity)
+        return x + dt * velocity(x, t)
 
     noise = jax.random.normal(key, (*batch_shape, cfg.horizon, cfg.action_dim))
     return jax.lax.fori_loop(0, steps, euler, noise)

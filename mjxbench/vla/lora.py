@@ -43,12 +43,13 @@ def default_targets(path: Path, leaf: jax.Array) -> bool:
 
 
 def trunk_targets(path: Path, leaf: jax.Array) -> bool:
-    """The attention and MLP kernels of the heads' transformer (openpi adapts attn + FFN).
+    """The attention and MLP kernels of the heads' transformers (openpi adapts attn + FFN): the
+    trunk, and pi0.5's action expert where the head has one.
 
     Input/output projections as narrow as action_dim or state_dim cannot hold openpi's ranks
     (16-32), so the heads are adapted where the width is.
     """
-    return "trunk" in path and default_targets(path, leaf)
+    return bool({"trunk", "expert"} & set(path)) and default_targets(path, leaf)
 
 
 def _matrix_shape(kernel: jax.Array) -> tuple[int, int]:

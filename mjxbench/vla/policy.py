@@ -6,8 +6,8 @@ The evaluator hands a policy only ``state.obs``, so camera images must be part o
 collector used, so the policy sees at test time exactly the pictures it was trained on.
 
 :func:`make_vla_policy` turns a variant into a ``Policy``: at every replanning step it computes
-the backbone features of the images (inside a ``lax.cond`` on the carried step counter, which
-stays unbatched under the evaluator's vmap, so the backbone and the head run only every
+the backbone features of the images (inside a ``lockstep.lockstep_cond`` on the carried step
+counter: a real branch even under the evaluator's vmap, so the backbone and the head run only every
 ``replan_every`` steps) and executes the chunk through ``variants.make_chunked_policy``. Its
 params are ``{"head": make_policy_params(...), "backbone": frozen variables, "instruction": (384,)}``.
 
@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from mjxbench.learn import state as ckpt
+from mjxbench.lockstep import lockstep_cond
 from mjxbench.policies import Policy
 from mjxbench.policies.artifact import Family, register_family
 from mjxbench.policies.artifact import META_FILE as ARTIFACT_META
@@ -50,17 +51,25 @@ class VisionEnv:
 
     ``obs["images/agent"]`` (image_size x image_size x 3) and ``obs["images/wrist"]`` (wrist_size,
     default image_size) are rendered from ``state.data`` after reset and after every step.
+
+    ``render_every`` k > 1 is for a policy that reads the cameras only when it replans, every k
+    steps from the episode start (``make_vla_policy`` with ``replan_every`` k): the images are
+    rendered after reset and after the steps that bring ``info["step"]`` to a multiple of k while
+    the episode runs (not done, not aligned: the evaluator holds a finished rollout), and carried
+    unchanged otherwise (``lockstep.lockstep_cond``: the rollouts of a batch render together).
     """
 
-    def __init__(self, env, image_size: int, wrist_size: int | None = None):
+    def __init__(self, env, image_size: int, wrist_size: int | None = None, render_every: int = 1):
         from mjxbench.envs.render import make_renderer
 
         wrist_size = image_size if wrist_size is None else wrist_size
         for name, size in (("image_size", image_size), ("wrist_size", wrist_size)):
             if not isinstance(size, int) or size < 8:
                 raise ValueError(f"VisionEnv {name}={size!r} must be an int >= 8 pixels.")
+        if not isinstance(render_every, int) or render_every < 1:
+            raise ValueError(f"VisionEnv render_every={render_every!r} must be an int >= 1 (1: every step).")
         self.env = env
-        self.image_size, self.wrist_size = image_size, wrist_size
+        self.image_size, self.wrist_size, self.render_every = image_size, wrist_size, render_every
         self._render = {
             "agent": make_renderer(env.mj_model, "agentview", image_size, image_size),
             "wrist": make_renderer(env.mj_model, "wrist", wrist_size, wrist_size),
@@ -72,15 +81,22 @@ class VisionEnv:
             raise AttributeError(name)
         return getattr(self.env, name)
 
-    def _with_images(self, state):
-        images = {f"images/{cam}": render(state.data)[0] for cam, render in self._render.items()}
-        return state.replace(obs={**state.obs, **images})
+    def _images(self, data) -> dict:
+        return {f"images/{cam}": render(data)[0] for cam, render in self._render.items()}
 
     def reset(self, rng):
-        return self._with_images(self.env.reset(rng))
+        state = self.env.reset(rng)
+        return state.replace(obs={**state.obs, **self._images(state.data)})
 
     def step(self, state, action):
-        return self._with_images(self.env.step(state, action))
+        new = self.env.step(state, action)
+        if self.render_every == 1:
+            return new.replace(obs={**new.obs, **self._images(new.data)})
+        live = (state.done <= 0) & (state.metrics["align"] <= 0)
+        fresh = live & (new.info["step"] % self.render_every == 0)
+        held = {key: state.obs[key] for key in (f"images/{cam}" for cam in self._render)}
+        images = lockstep_cond(fresh, lambda data, held: self._images(data), lambda data, held: held, new.data, held)
+        return new.replace(obs={**new.obs, **images})
 
     @property
     def observation_size(self):
@@ -105,14 +121,18 @@ def _check_images(obs, cameras, sizes: Mapping[str, int]):
 
 
 def make_vla_policy(
-    variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None
+    variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None,
+    lockstep: bool = True,
 ) -> Policy:
     """Policy for ``VisionEnv`` observations; params from :func:`vla_params`.
 
     ``image_sizes`` ({"agent": S, "wrist": S}) makes a wrong camera size fail at trace time
-    instead of silently feeding the head features of pictures it never saw.
+    instead of silently feeding the head features of pictures it never saw. ``lockstep``: see
+    ``variants.make_chunked_policy`` (a stored policy without the key ran with False, see
+    :func:`execution`).
     """
-    policy_fn, init_carry = make_chunked_policy(variant, replan_every)
+    policy_fn, init_carry = make_chunked_policy(variant, replan_every, lockstep)
+    cond = lockstep_cond if lockstep else jax.lax.cond
     bb = get_backbone(backbone)
     cameras = [cam for cam, key in CAMERA_KEYS.items() if key in variant.config.feature_dims]
     dim = variant.config.image_dim
@@ -124,20 +144,20 @@ def make_vla_policy(
         if image_sizes is not None:
             _check_images(obs, cameras, image_sizes)
 
-        def features():
+        def features(variables, images):
             out = {}
             for cam in cameras:  # one call per camera: the wrist view may have another size
-                images = obs[f"images/{cam}"]
-                flat = bb.features(params["backbone"], images.reshape(-1, *images.shape[-3:]))
-                out[CAMERA_KEYS[cam]] = flat.reshape(*images.shape[:-3], dim)
+                flat = bb.features(variables, images[cam].reshape(-1, *images[cam].shape[-3:]))
+                out[CAMERA_KEYS[cam]] = flat.reshape(*images[cam].shape[:-3], dim)
             return out
 
-        def stale():
+        def stale(variables, images):
             # Not replanning: the chunked policy reads its carried chunk, not these.
-            return {CAMERA_KEYS[cam]: jnp.zeros((*obs[f"images/{cam}"].shape[:-3], dim)) for cam in cameras}
+            return {CAMERA_KEYS[cam]: jnp.zeros((*images[cam].shape[:-3], dim)) for cam in cameras}
 
         replan = carry["step"] % replan_every == 0
-        obs_features = jax.lax.cond(replan, features, stale)
+        images = {cam: obs[f"images/{cam}"] for cam in cameras}
+        obs_features = cond(replan, features, stale, params["backbone"], images)
         state = obs_state(obs)
         obs_features["state"] = state
         obs_features["instruction"] = jnp.broadcast_to(
@@ -166,8 +186,12 @@ def variant_spec(variant) -> dict:
 
 
 def variant_from_spec(spec: Mapping[str, Any]):
+    """The variant a stored spec describes. A config field it lacks was added after it was written and
+    takes FlowHeadConfig's default, which is what heads had before (not the variant's newer
+    default: a pi05 stored without ``subtasks`` is the phase-classifier head it was trained as)."""
     extra = {"num_bins": spec["num_bins"]} if "num_bins" in spec else {}
-    return make_variant(spec["name"], **spec["config"], **extra)
+    stored = {f.name: f.default for f in dataclasses.fields(FlowHeadConfig)} | dict(spec["config"])
+    return make_variant(spec["name"], **stored, **extra)
 
 
 def _policy_like(variant) -> dict:
@@ -258,12 +282,28 @@ def image_sizes(meta: Mapping[str, Any]) -> dict[str, int]:
     return {"agent": int(meta["image_size"]), "wrist": int(meta["wrist_size"])}
 
 
-def wrap_env(env, checkpoint) -> VisionEnv:
-    """``env`` as the VisionEnv the checkpoint's policy needs (camera sizes from its meta)."""
-    meta, _, _ = read_policy_meta(checkpoint)
+def lockstep(stored: Mapping[str, Any]) -> bool:
+    """Whether a stored policy (checkpoint meta or artifact config) replans in lockstep. Those stored
+    before the key existed ran the select program their recorded replay rates come from."""
+    return bool(stored.get("lockstep", False))
+
+
+def vision_env(env, stored: Mapping[str, Any]) -> VisionEnv:
+    """``env`` as the VisionEnv a stored policy needs (camera sizes, rendering only when it replans)."""
     if isinstance(env, VisionEnv):
         return env
-    return VisionEnv(env, int(meta["image_size"]), int(meta["wrist_size"]))
+    render_every = int(stored["replan_every"]) if lockstep(stored) else 1
+    return VisionEnv(env, int(stored["image_size"]), int(stored["wrist_size"]), render_every)
+
+
+def stored_policy(variant, stored: Mapping[str, Any]) -> Policy:
+    return make_vla_policy(variant, int(stored["replan_every"]), stored["backbone"], image_sizes(stored),
+                           lockstep(stored))
+
+
+def wrap_env(env, checkpoint) -> VisionEnv:
+    """``env`` as the VisionEnv the checkpoint's policy needs (from its meta)."""
+    return vision_env(env, read_policy_meta(checkpoint)[0])
 
 
 def load_policy(env, checkpoint) -> tuple[Policy, dict]:
@@ -285,20 +325,18 @@ def load_policy(env, checkpoint) -> tuple[Policy, dict]:
             f"build it with make({scene!r}, action_space={ACTION_SPACE!r})"
         )
     variant, head, meta = restore_policy(path)
-    policy = make_vla_policy(variant, int(meta["replan_every"]), meta["backbone"], image_sizes(meta))
-    return policy, vla_params(head, env.task.instruction, meta["backbone"])
+    return stored_policy(variant, meta), vla_params(head, env.task.instruction, meta["backbone"])
 
 
 # -- the artifact families (pi0, pi05, openvla) ------------------------------------------------------
-def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int) -> dict:
+def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool) -> dict:
     return {"variant": variant_spec(variant), "image_size": int(sizes["agent"]), "wrist_size": int(sizes["wrist"]),
-            "backbone": backbone, "replan_every": int(replan_every)}
+            "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep)}
 
 
 def _build_artifact(config, env):
     variant = variant_from_spec(config["variant"])
-    like = jax.eval_shape(lambda: _policy_like(variant))
-    return make_vla_policy(variant, int(config["replan_every"]), config["backbone"], image_sizes(config)), like
+    return stored_policy(variant, config), jax.eval_shape(lambda: _policy_like(variant))
 
 
 def _deploy(head, config, env):
@@ -306,13 +344,9 @@ def _deploy(head, config, env):
     return vla_params(head, env.task.instruction, config["backbone"])
 
 
-def _wrap_env(config, env):
-    return env if isinstance(env, VisionEnv) else VisionEnv(env, int(config["image_size"]), int(config["wrist_size"]))
-
-
 for _name in ("pi0", "pi05", "openvla"):
     register_family(Family(_name, ACTION_SPACE, _build_artifact, trainer=f"experiments/finetune_flow_head.py --variant {_name}",
-                           deploy=_deploy, wrap_env=_wrap_env))
+                           deploy=_deploy, wrap_env=lambda config, env: vision_env(env, config)))
 
 
 def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path:
@@ -322,6 +356,6 @@ def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path
     variant, head, meta = restore_policy(checkpoint)
     sizes = image_sizes(meta)
     env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"])
-    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]))
-    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history")}
+    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta))
+    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep")}
     return save_artifact(out, family=variant.name, params=head, config=config, env=env, command=command, extra=extra)

@@ -1,10 +1,15 @@
 """The paper's three VLA-style heads behind one interface, and a receding-horizon policy.
 
-- ``pi0``: both cameras, continuous flow-matching chunk (``flow_head.FlowHead``).
-- ``pi05``: pi0 plus "reason then act": a classifier predicts the subtask phase from the
-  observation and the chunk is conditioned on that phase's embedding (teacher-forced labels in
-  training, the classifier's argmax at inference). Default phases: 0 reach, 1 pickup/lift,
-  2 transport, 3 place/insert, 4 release/retreat.
+- ``pi0``: both cameras, continuous flow-matching chunk (``flow_head.FlowHead``) of openpi's 50 steps
+  integrated in 10 Euler steps (the ``FlowHeadConfig`` defaults; the CPU commands pass a shorter
+  chunk, e.g. ``finetune_flow_head.HORIZON``).
+- ``pi05``: pi0.5's "reason then act" with knowledge insulation (``reasoning.ReasonActHead``): a
+  shared trunk decodes the current subtask as text in the MiniLM vocabulary (one text per phase:
+  ``data.SUBTASKS``), a separate action expert integrates the chunk from the trunk's features
+  under ``stop_gradient``. Heads stored before it existed (no ``subtasks`` in their config) are
+  the earlier form: a phase classifier whose argmax phase embedding conditions the chunk
+  (``make_variant("pi05", subtasks=(), knowledge_insulation=False)`` builds one). Phases: 0 reach,
+  1 pickup/lift, 2 transport, 3 place/insert, 4 release/retreat.
 - ``openvla``: agent view only; each action dimension is one of 256 uniform bins over [-1, 1]
   (normalised units) and the 7 tokens of a single step are decoded autoregressively (causal
   over dimensions, as OpenVLA's language model emits them) with cross-entropy / argmax.
@@ -25,6 +30,8 @@ import jax
 import jax.numpy as jnp
 
 from mjxbench.learn.normalize import Normalizer
+from mjxbench.lockstep import lockstep_cond
+from mjxbench.vla.data import SUBTASKS
 from mjxbench.vla.flow_head import (
     FlowHeadConfig,
     ObservationEncoder,
@@ -36,23 +43,31 @@ from mjxbench.vla.flow_head import (
     prefix_mask,
     sample_actions,
 )
+from mjxbench.vla.reasoning import init_reason_act, reason_act_loss, sample_reason_act
 
 
 @dataclasses.dataclass(frozen=True)
 class FlowVariant:
-    """pi0 / pi05: flow-matching chunk head (phases on when ``config.num_phases``)."""
+    """pi0 / pi05: flow-matching chunk head. pi05's phase is a classifier (``config.num_phases``)
+    or, with ``config.subtasks``, decoded text read by a separate action expert (``reasoning``)."""
 
     name: str
     config: FlowHeadConfig
 
+    @property
+    def _head(self):
+        if self.config.subtasks:
+            return init_reason_act, reason_act_loss, sample_reason_act
+        return init_flow_head, flow_matching_loss, sample_actions
+
     def init(self, key: jax.Array) -> Params:
-        return init_flow_head(self.config, key)
+        return self._head[0](self.config, key)
 
     def loss(self, params, batch, key):
-        return flow_matching_loss(params, self.config, batch, key)
+        return self._head[1](params, self.config, batch, key)
 
     def predict_chunk(self, params, cond, key):
-        return sample_actions(params, self.config, cond, key)
+        return self._head[2](params, self.config, cond, key)
 
 
 def action_to_tokens(x: jax.Array, num_bins: int) -> jax.Array:
@@ -147,13 +162,13 @@ Variant = FlowVariant | TokenVariant
 # Per variant: defaults it sets, and fields fixed by what the variant is.
 _DEFAULTS: dict[str, dict[str, Any]] = {
     "pi0": {},
-    "pi05": {"num_phases": 5},
+    "pi05": {"num_phases": len(SUBTASKS), "subtasks": SUBTASKS, "knowledge_insulation": True},
     "openvla": {"use_wrist": False, "horizon": 1},
 }
 _FIXED: dict[str, dict[str, Any]] = {
-    "pi0": {"num_phases": 0},
+    "pi0": {"num_phases": 0, "subtasks": (), "knowledge_insulation": False},
     "pi05": {},
-    "openvla": {"horizon": 1, "num_phases": 0},
+    "openvla": {"horizon": 1, "num_phases": 0, "subtasks": (), "knowledge_insulation": False},
 }
 VARIANT_NAMES = tuple(_DEFAULTS)
 
@@ -162,6 +177,8 @@ def make_variant(name: str, **overrides) -> Variant:
     """Builds a variant; overrides are ``FlowHeadConfig`` fields (and ``num_bins`` for openvla)."""
     if name not in _DEFAULTS:
         raise ValueError(f"unknown VLA variant {name!r}; valid names: {list(VARIANT_NAMES)}.")
+    # A stored config comes back from JSON: its tuples are lists.
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     extra = {"num_bins"} if name == "openvla" else set()
     valid = {f.name for f in dataclasses.fields(FlowHeadConfig)} | extra
     unknown = sorted(set(overrides) - valid)
@@ -195,7 +212,7 @@ def make_policy_params(
 
 
 def make_chunked_policy(
-    variant: Variant, replan_every: int
+    variant: Variant, replan_every: int, lockstep: bool = True
 ) -> tuple[Callable[..., tuple[jax.Array, dict]], Callable[..., dict]]:
     """Receding-horizon control: predict a chunk, execute its first ``replan_every`` actions.
 
@@ -206,7 +223,11 @@ def make_chunked_policy(
     current normalised chunk, a scalar step counter and the previous raw action.
 
     A leading batch shape in ``obs_features`` runs all environments in lockstep with one real
-    ``lax.cond`` branch; under ``vmap`` the cond becomes a select that predicts every step.
+    ``lax.cond`` branch; under ``vmap`` (the evaluator's) too with ``lockstep`` (``lockstep.lockstep_cond``):
+    the chunk is sampled only on the steps where some rollout replans. ``lockstep=False`` is the
+    program policies were shipped with (a select that samples at every step): the same actions, but
+    XLA compiles the rollout differently, so its float rounding, and a chaotic contact rollout
+    with it, differs; replays of recorded rates need it.
     """
     c = variant.config
     if not isinstance(replan_every, int) or not 1 <= replan_every <= c.horizon:
@@ -232,10 +253,11 @@ def make_chunked_policy(
         cond["state"] = state_norm.normalize(obs_features["state"])
         cond["prev_action"] = action_norm.normalize(carry["prev_action"])
         offset = carry["step"] % replan_every
-        chunk = jax.lax.cond(
+        chunk = (lockstep_cond if lockstep else jax.lax.cond)(
             offset == 0,
-            lambda: variant.predict_chunk(policy_params["model"], cond, key),
-            lambda: carry["chunk"],
+            lambda model, cond, key, old: variant.predict_chunk(model, cond, key),
+            lambda model, cond, key, old: old,
+            policy_params["model"], cond, key, carry["chunk"],
         )
         action = action_norm.unnormalize(jnp.take(chunk, offset, axis=-2))
         return action, {"chunk": chunk, "step": carry["step"] + 1, "prev_action": action}
