@@ -23,7 +23,7 @@ from mjxbench.vla.flow_head import (
     sample_time,
 )
 from mjxbench.vla.data import SUBTASKS
-from mjxbench.vla.policy import variant_from_spec, variant_spec
+from mjxbench.vla.policy import lockstep, variant_from_spec, variant_spec
 from mjxbench.vla.reasoning import decode_subtask, predict_subtask, subtask_vocabulary
 from mjxbench.vla.text import load_minilm
 from mjxbench.vla.variants import (
@@ -392,6 +392,8 @@ def test_stored_configs_without_the_new_fields_restore_as_they_were_trained():
         make_variant("pi05", subtasks=())
     with pytest.raises(ValueError, match="subtasks=.*changes what the variant is"):
         make_variant("pi0", subtasks=SUBTASKS)
+    # A policy stored before lockstep replanning existed replays the program it was recorded with.
+    assert not lockstep({"replan_every": 5}) and lockstep({"replan_every": 5, "lockstep": True})
 
 
 def test_chunked_policy_replans_exactly_every_k_steps_under_scan():
