@@ -220,11 +220,21 @@ class ObservationEncoder(nn.Module):
         return jnp.stack(tokens, axis=-2)
 
 
+def setup_action_side(head: nn.Module) -> None:
+    """Creates, from ``head.setup``, the submodules and parameter :func:`action_velocity` reads."""
+    c = head.cfg
+    head.action_in = nn.Dense(c.width)
+    head.action_time_in = nn.Dense(c.width)
+    head.action_time_out = nn.Dense(c.width)
+    head.action_pos = head.param("action_pos", nn.initializers.normal(0.02), (c.horizon, c.width))
+    head.action_out = nn.Dense(c.action_dim)
+
+
 def action_velocity(head: nn.Module, transformer: Transformer, ctx, x_t, t):
     """pi0's action side: noisy chunk + time through an MLP, then ``transformer`` over ``[ctx | chunk]``.
 
-    ``head`` owns the submodules action_in, action_time_in, action_time_out, action_out and the
-    parameter action_pos (FlowHead runs this on its one trunk, the reasoning head on its expert).
+    ``head`` owns what :func:`setup_action_side` creates (FlowHead runs this on its one trunk, the
+    reasoning head on its expert).
     """
     c = head.cfg
     time_emb = jnp.broadcast_to(posemb_sincos(t, c.width)[..., None, :], (*x_t.shape[:-1], c.width))
@@ -244,12 +254,8 @@ class FlowHead(nn.Module):
     def setup(self):
         c = self.cfg
         self.encoder = ObservationEncoder(c)
-        self.action_in = nn.Dense(c.width)
-        self.action_time_in = nn.Dense(c.width)
-        self.action_time_out = nn.Dense(c.width)
-        self.action_pos = self.param("action_pos", nn.initializers.normal(0.02), (c.horizon, c.width))
+        setup_action_side(self)
         self.trunk = Transformer(c.width, c.depth, c.num_heads, c.mlp_dim)
-        self.action_out = nn.Dense(c.action_dim)
         if c.num_phases:
             self.phase_hidden = nn.Dense(c.width)
             self.phase_out = nn.Dense(c.num_phases)

@@ -38,6 +38,7 @@ from mjxbench.vla.flow_head import (
     flow_pair,
     integrate,
     prefix_mask,
+    setup_action_side,
 )
 from mjxbench.vla.text import EMBED_DIM, load_minilm
 
@@ -92,12 +93,8 @@ class ReasonActHead(nn.Module):
         self.subtask_out = nn.Dense(EMBED_DIM)
         self.subtask_bias = self.param("subtask_bias", nn.initializers.zeros, (len(vocab["ids"]),))
         # The action expert: pi0's action side on its own transformer.
-        self.action_in = nn.Dense(c.width)
-        self.action_time_in = nn.Dense(c.width)
-        self.action_time_out = nn.Dense(c.width)
-        self.action_pos = self.param("action_pos", nn.initializers.normal(0.02), (c.horizon, c.width))
+        setup_action_side(self)
         self.expert = Transformer(c.width, c.depth, c.num_heads, c.mlp_dim)
-        self.action_out = nn.Dense(c.action_dim)
 
     def encode(self, cond):
         return self.encoder(cond)
