@@ -24,12 +24,15 @@ DIR/<scene>_<family>/ by mjxbench.policies.reference.ship: its artifact, and an 
 recorded by replaying it on --ci-rollouts test placements exactly as tests/test_cli_smoke.py
 does (the hull of that replay's interval and the --eval-rollouts-placement one).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
+.ci/run runs it and tests/test_benchmark.py checks what it wrote. Its stages share compiled programs
+(see quick()): one desk env config, the ee_delta row trained on Stage II's image store, the
+robustness curves in the sweep's grid programs, the ablation's off arm Stage I's DQN run.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
+import os
 import pathlib
 import time
 from typing import Literal
@@ -38,6 +41,7 @@ import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.bench import stages as bench_stages
+from mjxbench.bench.stages import finished, run  # noqa: F401  (finished: also experiments/demo_sources.py)
 from mjxbench.learn.loop import run_cli
 from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
@@ -49,7 +53,7 @@ from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
 from mjxbench.policies import reference
 from mjxbench.policies.artifact import default_command
-from mjxbench.provenance import to_json_safe, write_result_json
+from mjxbench.provenance import write_result_json
 
 VARIANTS = ("pi0", "pi05", "openvla")
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
@@ -82,7 +86,7 @@ class Args:
     robustness: RobustnessConfig = RobustnessConfig()  # --stage robustness: magnitudes, placements
     policies: pathlib.Path = pathlib.Path("checkpoints")  # shipped policies robustness (and Stage III) evaluate
     robust_families: tuple[str, ...] = bench_stages.RL_FAMILIES  # of --policies; the VLA ones render cameras
-    # The DQN of the noise-injection ablation (trained twice, --dqn.noise.enabled off and on): Stage I's.
+    # The DQN of the noise-injection ablation (noise off and on): Stage I's, whose run is then the off arm.
     ablation: DQNConfig = train_dqn.Args().dqn
 
 
@@ -116,6 +120,18 @@ def collect(args: Args, scene: str, n: int, action_space: str, images: bool = Fa
                                                              action_space=action_space, collect=cfg))
 
 
+def stage2_demos(args: Args, scene: str) -> int:
+    return args.n_demos_desk if scene == "desk" else args.n_demos_ground
+
+
+def stage1_store(args: Args, scene: str, action_space: str) -> pathlib.Path:
+    """Stage I's demonstrations in `action_space`. --quick: the ee_delta row learns from Stage II's
+    image store (its first --n-demos-<scene>), which saves CI a collection program of its own."""
+    if args.quick and action_space == "ee_delta":
+        return collect(args, scene, stage2_demos(args, scene), action_space, images=True)
+    return collect(args, scene, args.n_demos, action_space)
+
+
 def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
     """(trainer main, its Args) per Stage I row of `scene`; --quick shortens only the training budgets."""
     unknown = set(args.agents) - {"mlp", "dqn", "hrl", *EXTRA_ROWS}
@@ -127,7 +143,7 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
                   episode_steps=steps)
     # The demonstrations each row learns from, collected (or reused) only if a row needs them.
     spaces = {name: "ee_delta" if name == "mlp_ee" else "joint_delta" for name in names}
-    stores = {space: collect(args, scene, args.n_demos, space) for space in sorted(set(spaces.values()))}
+    stores = {space: stage1_store(args, scene, space) for space in sorted(set(spaces.values()))}
     lattice, ee = stores.get("joint_delta"), stores.get("ee_delta")
     # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
     # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
@@ -163,7 +179,7 @@ def stage1(args: Args) -> list[pathlib.Path]:
 def stage2(args: Args) -> list[pathlib.Path]:
     written = []
     for scene in args.scenes:
-        n = args.n_demos_desk if scene == "desk" else args.n_demos_ground
+        n = stage2_demos(args, scene)
         demos = collect(args, scene, n, "ee_delta", images=True)
         for variant in args.variants:
             run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
@@ -176,28 +192,6 @@ def stage2(args: Args) -> list[pathlib.Path]:
             if args.checkpoints is not None:
                 ship(args, result)
     return written
-
-
-def run(args: Args, name: str, main, run_args) -> dict:
-    """The trainer's result: a finished run of the same config with --reuse, else a fresh (or resumed) one."""
-    result = finished(run_args) if args.reuse else None
-    if result is None:
-        return main(run_args)
-    print(f"{name}: reusing {run_args.out / 'result.json'} (same config)")
-    return result
-
-
-BOOKKEEPING = ("out", "resume", "tensorboard")  # settings that do not change a run's numbers
-
-
-def finished(run_args) -> dict | None:
-    """The result.json of a completed run with the same config as `run_args` (else None)."""
-    path = run_args.out / "result.json"
-    if not path.is_file():
-        return None
-    result = json.loads(path.read_text())
-    same = lambda config: {k: v for k, v in config.items() if k not in BOOKKEEPING}  # noqa: E731
-    return result if same(result["config"]) == same(to_json_safe(dataclasses.asdict(run_args), "config")) else None
 
 
 def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib.Path:
@@ -217,20 +211,20 @@ def ship(args: Args, result: dict) -> pathlib.Path:
 def main(args: Args) -> list[pathlib.Path]:
     t0 = time.perf_counter()
     args = quick(args) if args.quick else args
-    written = []
-    if args.stage in ("1", "all"):
-        written += stage1(args)
-    if args.stage in ("2", "all"):
-        written += stage2(args)
-    if args.stage in ("sweep", "all"):
-        written += bench_stages.sweep_stage(args)
-    if args.stage in ("robustness", "all"):
-        written += bench_stages.robustness_stage(args)
-    if args.stage in ("3", "all"):
-        written += bench_stages.stage3(args)
+    written, seconds = [], {}
+    # --stage all runs them in this order (Stage III reads the others' results).
+    stages = {"1": stage1, "2": stage2, "sweep": bench_stages.sweep_stage, "robustness": bench_stages.robustness_stage,
+              "3": bench_stages.stage3}
+    for name, stage in stages.items():
+        if args.stage in (name, "all"):
+            t = time.perf_counter()
+            written += stage(args)
+            seconds[name] = time.perf_counter() - t
+            print(f"benchmark stage {name}: {seconds[name]:.0f}s (load {os.getloadavg()[0]:.1f})", flush=True)
     report.regenerate_readme(args.out)
     print(f"benchmark stage {args.stage}{' (quick)' if args.quick else ''}: {len(written)} result files in "
-          f"{args.out}, tables in {args.out / report.README}, {time.perf_counter() - t0:.0f}s")
+          f"{args.out}, tables in {args.out / report.README}, {time.perf_counter() - t0:.0f}s "
+          f"({', '.join(f'{k} {v:.0f}s' for k, v in seconds.items())})")
     return written
 
 

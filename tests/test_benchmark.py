@@ -27,9 +27,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 def quick():
     """The quick run's Args and files, from the output of
     `python experiments/benchmark.py --stage all --quick --out R/results --runs R/runs --data R/data`
-    named by MJXBENCH_QUICK_ROOT=R. That run took over 14 min of wall time on the 2-core machine (2026-12-15),
-    over the 5-minute budget it needs to have for CI, so CI does not run it and these tests wait
-    for its output."""
+    named by MJXBENCH_QUICK_ROOT=R. .ci/run runs that command first, as a user would, and sets
+    the variable; a plain `pytest` skips these tests rather than spend minutes on the run."""
     given = os.environ.get("MJXBENCH_QUICK_ROOT")
     if not given:
         pytest.skip("set MJXBENCH_QUICK_ROOT to the parent of a `benchmark.py --stage all --quick` run's "
@@ -82,6 +81,10 @@ def test_quick_tables_1_and_2_are_results_of_the_quick_protocol(quick):
                 block = result[stage]
                 assert block["n"] % args.eval_rollouts == 0 and 0 <= block["ci"][0] <= block["rate"] <= block["ci"][1] <= 1
             assert result["scene"] == "desk"
+    for name in args.agents:  # the fixed-placement column, run in the perturbed evaluation's program
+        fixed = _json(args.out / "table1" / f"desk_{name}.json")["fixed"]
+        assert fixed["n_rollouts"] == 1 and fixed["pickup"]["n"] == 1
+        assert fixed["perturbation"]["piece_xy"] == [0.0, 0.0] and fixed["perturbation"]["piece_yaw"] == 0.0
 
 
 def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
@@ -111,7 +114,11 @@ def test_quick_robustness_covers_the_magnitudes_and_the_noise_ablation(quick):
         curve = _json(args.out / "robustness" / f"{name}.json")
         assert curve["magnitudes"] == list(args.robustness.magnitudes)
         assert [b["n"] for b in curve["pickup"]] == [args.robustness.eval_rollouts] * len(curve["magnitudes"])
+    # The off arm is Stage I's DQN (the same config), not a second training; the on arm its own run.
+    off = _json(args.out / "robustness" / "desk_dqn_noise_off.json")
+    assert off["artifact"] == str(args.runs / "desk_dqn" / "artifact") and off["ablation"]["noise"] == "off"
     on = _json(args.out / "robustness" / "desk_dqn_noise_on.json")
+    assert on["artifact"] == str(args.runs / "dqn_noise_on" / "artifact")
     assert on["ablation"]["noise"] == "on" and on["config"]["eval_rollouts"] == args.robustness.eval_rollouts
     assert "desk_mlp" in summary["policies"]  # a shipped policy from checkpoints/
 

@@ -1,5 +1,6 @@
 """The evaluator on policies whose answer is known, and its seeding / chunking / sharding contract."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -105,6 +106,21 @@ def test_early_stop_matches_full_length(env, evaluator):
         early = evaluator.outcomes(jnp.int32(mode))
         assert early["episode_length"].min() < STEPS
         _assert_same_outcomes(full.outcomes(jnp.int32(mode)), early, atol=0)
+
+
+def test_fixed_rollouts_run_in_the_same_program_as_the_unperturbed_env(env, evaluator):
+    """Fixed-placement rollouts beside the perturbed ones (magnitude 0, passed as data) give what an
+    evaluation of the unperturbed env gives, and leave the perturbed rollouts as they were."""
+    cfg = dict(seed=0, max_steps=STEPS, check_every=30)
+    both = Evaluator(env, evaluator.policy, EvalConfig(n_rollouts=N, fixed_rollouts=2, **cfg))
+    fixed_env = make("desk", perturbation="none")
+    alone = Evaluator(fixed_env, evaluator.policy, EvalConfig(n_rollouts=2, **cfg))
+    r = both.evaluate(jnp.int32(EXPERT))
+    as_arrays = lambda result: {k: np.asarray(v) for k, v in result["per_rollout"].items()}  # noqa: E731
+    _assert_same_outcomes(evaluator.outcomes(jnp.int32(EXPERT)), as_arrays(r))
+    _assert_same_outcomes(alone.outcomes(jnp.int32(EXPERT)), as_arrays(r["fixed"]))
+    assert r["fixed"]["align"]["n"] == 2 and r["fixed"]["align"]["rate"] == 1.0
+    assert r["fixed"]["perturbation"] == dataclasses.asdict(fixed_env.perturbation) != r["perturbation"]
 
 
 def _assert_same_outcomes(a, b, atol=1e-2):

@@ -8,6 +8,11 @@ splits the settings axis across the local devices, and runs the grid in equal ch
 (XLA:CPU hangs on MJX batches above MAX_CPU_BATCH_PER_DEVICE per device), so a whole grid costs
 one compile whatever its size. Every setting sees the same placements: differences between
 settings are not placement luck.
+
+`scaled_rollout` is the one setting shape the benchmark uses, (policy params, perturbation
+magnitude): the sample-efficiency sweep varies the params at magnitude 1, robustness the
+magnitude at one policy's params, so for the same policy structure, env and sizes both run one
+compiled program (the persistent cache finds the other's).
 """
 
 from __future__ import annotations
@@ -20,9 +25,35 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from mjxbench.envs.placements import placement_keys
+from mjxbench.eval.evaluator import make_rollout
 from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding
 
 GPU_BATCH = 4096  # rollouts per program run off CPU (memory, not a hang)
+CHUNK_STEPS = 25  # steps between the grid's checks that every rollout has finished
+
+
+class Scaled:
+    """`env` whose resets draw perturbations at `magnitude` x its ranges (a traced value is fine)."""
+
+    def __init__(self, env, magnitude):
+        self._env, self._magnitude = env, magnitude
+
+    def reset(self, rng):
+        return self._env.reset(rng, self._magnitude)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def scaled_rollout(env, policy, max_steps: int, observe_as: Callable = lambda env: env) -> Callable:
+    """rollout((params, magnitude), keys) for grid_outcomes: `policy` on `env` (seen through
+    `observe_as`, e.g. an artifact's camera wrapper) with the perturbation scaled by magnitude."""
+
+    def rollout(setting, keys):
+        params, magnitude = setting
+        return make_rollout(observe_as(Scaled(env, magnitude)), policy, max_steps, chunk_steps=CHUNK_STEPS)(params, keys)
+
+    return rollout
 
 
 def leading(tree) -> int:

@@ -14,12 +14,13 @@ import json
 import pathlib
 import time
 
+import jax
 import numpy as np
 from matplotlib.figure import Figure
 
-from mjxbench.bench.grid import grid_outcomes
+from mjxbench.bench.grid import grid_outcomes, scaled_rollout
 from mjxbench.envs import make
-from mjxbench.eval.evaluator import STAGES, make_rollout
+from mjxbench.eval.evaluator import STAGES
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import artifact
 
@@ -38,44 +39,29 @@ class RobustnessConfig:
             raise ValueError(f"eval_rollouts={self.eval_rollouts} must be >= 1")
 
 
-class Scaled:
-    """`env` whose resets draw perturbations at `magnitude` x its ranges (a traced value is fine)."""
-
-    def __init__(self, env, magnitude):
-        self._env, self._magnitude = env, magnitude
-
-    def reset(self, rng):
-        return self._env.reset(rng, self._magnitude)
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-
-def episode_steps(path: pathlib.Path, env) -> int:
-    """The episode length the policy was checked with (its expected.json), else the env's."""
+def episode_steps(path: pathlib.Path) -> int | None:
+    """The episode length the policy was checked with (its expected.json), if recorded."""
     expected = pathlib.Path(path) / "expected.json"
-    if expected.is_file():
-        return int(json.loads(expected.read_text())["max_steps"])
-    return int(env.episode_steps)
+    return int(json.loads(expected.read_text())["max_steps"]) if expected.is_file() else None
 
 
 def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | None = None) -> dict:
     """Success of the artifact at `path` at every magnitude: {"magnitudes", stage: [rate blocks]}."""
     path = pathlib.Path(path)
     spec = artifact.read_spec(path)
-    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation)
-    env = artifact.env_for(path, base)
-    policy, params = artifact.load(path, env)
-    steps = int(max_steps or episode_steps(path, base))
-
-    def rollout(magnitude, keys):
-        # Built at trace time around the traced magnitude; the policy's own env is the unscaled one.
-        return make_rollout(artifact.env_for(path, Scaled(base, magnitude)), policy, steps, chunk_steps=25)(params, keys)
-
+    # The env ends episodes at the policy's episode length, as the sweep's env does: the same
+    # policy structure then runs the sweep's compiled grid program.
+    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
+                episode_steps=max_steps or episode_steps(path))
+    policy, params = artifact.load(path, artifact.env_for(path, base))
+    steps = int(base.episode_steps)
+    rollout = scaled_rollout(base, policy, steps, observe_as=lambda env: artifact.env_for(path, env))
+    mags = np.asarray(config.magnitudes, np.float32)
+    # The params are data, one copy per magnitude (not constants of the program).
+    settings = (jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a), (len(mags), *np.shape(a))), params), mags)
     timing: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
-    out = grid_outcomes(rollout, np.asarray(config.magnitudes, np.float32), config.eval_rollouts, seed=config.seed,
-                        timing=timing)
+    out = grid_outcomes(rollout, settings, config.eval_rollouts, seed=config.seed, timing=timing)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
     print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.eval_rollouts} rollouts in "
           f"{timing['wall_seconds']:.0f}s ({timing['cpu_seconds']:.0f} CPU s)", flush=True)

@@ -3,7 +3,8 @@
     --stage sweep       sample efficiency: success vs 10, 20, ..., 200 demonstrations per learner
                         (mjxbench.bench.sweep), -> <out>/sweep/desk.{json,md,png}
     --stage robustness  success vs perturbation magnitude of the shipped policies in --policies, and
-                        the DQN noise-injection ablation (trained here, on vs off), -> <out>/robustness/
+                        the DQN noise-injection ablation (Stage I's DQN, noise off and on; off reuses
+                        Stage I's run under --stage all or --reuse), -> <out>/robustness/
     --stage 3           best RL vs best VLA per scene from <out>'s result files (mjxbench.bench.compare),
                         -> <out>/stage3/comparison.{json,md,png}
 
@@ -25,7 +26,7 @@ from mjxbench.learn.demos import load_demos
 from mjxbench.bench import compare, robustness, sweep
 from mjxbench.envs import make
 from mjxbench.policies import artifact
-from mjxbench.provenance import provenance, write_result_json
+from mjxbench.provenance import provenance, to_json_safe, write_result_json
 
 RL_FAMILIES = ("mlp", "dqn", "hrl")
 
@@ -35,13 +36,39 @@ def machine() -> dict:
     return {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
 
 
-def desk_demos(args) -> pathlib.Path:
-    """The desk joint_delta store the sweep and the ablation share, collected if missing: enough
-    for the sweep's largest count and Stage I's --demos (episode i is demonstration-stream
-    placement i, so its first --demos episodes are Stage I's demonstrations)."""
-    n = max(args.n_demos, max(args.sweep.counts))
+BOOKKEEPING = ("out", "resume", "tensorboard")  # settings that do not change a run's numbers
+
+
+def finished(run_args) -> dict | None:
+    """The result.json of a completed run with the same config as `run_args` (else None)."""
+    path = run_args.out / "result.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    same = lambda config: {k: v for k, v in config.items() if k not in BOOKKEEPING}  # noqa: E731
+    return result if same(result["config"]) == same(to_json_safe(dataclasses.asdict(run_args), "config")) else None
+
+
+def run(args, name: str, main, run_args) -> dict:
+    """The trainer's result: a finished run of the same config with --reuse, else a fresh (or resumed) one."""
+    result = finished(run_args) if args.reuse else None
+    if result is None:
+        return main(run_args)
+    print(f"{name}: reusing {run_args.out / 'result.json'} (same config)")
+    return result
+
+
+def joint_store(args, n: int) -> pathlib.Path:
+    """The desk joint_delta expert store of `n` demonstrations under --data, collected if missing,
+    as Stage I collects its own (experiments/benchmark.py collect: the same name and settings)."""
     return collect_demos.collect_to_store(collect_demos.Args(
         scene="desk", n_demos=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
+
+
+def desk_demos(args) -> pathlib.Path:
+    """The store the sweep reads: enough for its largest count and Stage I's --n-demos (episode i is
+    demonstration-stream placement i, so its first --n-demos episodes are Stage I's demonstrations)."""
+    return joint_store(args, max(args.n_demos, max(args.sweep.counts)))
 
 
 def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:
@@ -67,10 +94,13 @@ def sweep_stage(args) -> list[pathlib.Path]:
     return write(args.out / "sweep", "desk", payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
 
 
+STAGE1_DQN = "desk_dqn"  # Stage I's desk DQN run under --runs (experiments/benchmark.py stage1_runs)
+
+
 def ablation_runs(args) -> dict[str, train_dqn.Args]:
-    """The DQN trained on Stage I's demonstrations with noise injection off and on (all else equal)."""
-    base = train_dqn.Args(scene="desk", agent="dqn", demos=desk_demos(args), n_demos=args.n_demos, eval_rollouts=args.eval_rollouts,
-                          resume=args.resume, tensorboard=False, dqn=args.ablation)
+    """Stage I's desk DQN run (its demonstrations and settings) with noise injection off and on, all else equal."""
+    base = train_dqn.Args(scene="desk", agent="dqn", demos=joint_store(args, args.n_demos), eval_rollouts=args.eval_rollouts,
+                          episode_steps=args.episode_steps_desk, resume=args.resume, tensorboard=False, dqn=args.ablation)
     return {f"desk_dqn_noise_{state}": dataclasses.replace(
         base, out=args.runs / f"dqn_noise_{state}",
         dqn=dataclasses.replace(args.ablation, noise=NoiseConfig(enabled=state == "on"))) for state in ("off", "on")}
@@ -79,11 +109,20 @@ def ablation_runs(args) -> dict[str, train_dqn.Args]:
 def robustness_stage(args) -> list[pathlib.Path]:
     config, out = args.robustness, args.out / "robustness"
     t0, c0 = time.perf_counter(), time.process_time()
-    policies = {d.name: d for d in sorted(args.policies.iterdir())
-                if (d / "artifact.json").is_file() and artifact.read_spec(d).family in args.robust_families}
+    specs = {d: artifact.read_spec(d) for d in sorted(args.policies.iterdir()) if (d / "artifact.json").is_file()}
+    # Of the scenes the benchmark runs (--scenes): --quick evaluates desk only.
+    policies = {d.name: d for d, spec in specs.items() if spec.family in args.robust_families and spec.scene in args.scenes}
     ablation, steps = {}, {}
     for name, run_args in ablation_runs(args).items():
-        result = train_dqn.main(run_args)
+        # With the ablation's DQN config Stage I's (the default), the off arm is Stage I's run: that
+        # one, not a second training, when Stage I ran it in this command (or under --reuse).
+        stage1 = dataclasses.replace(run_args, out=args.runs / STAGE1_DQN)
+        result = finished(stage1) if args.stage == "all" or args.reuse else None
+        if result is not None:
+            print(f"{name}: Stage I's run {stage1.out} (same config)")
+            run_args = stage1
+        else:
+            result = run(args, name, train_dqn.main, run_args)
         policies[name], steps[name] = run_args.out / artifact.ARTIFACT_DIR, run_args.episode_steps
         ablation[name] = {s: result[s] for s in ("pickup", "place", "align")} | {"train_seconds": result["train_seconds"]}
     if not policies:

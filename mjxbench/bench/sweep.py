@@ -34,9 +34,9 @@ from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, bc_po
 from mjxbench.agents.networks import MLP
 from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.learn.normalize import Normalizer
-from mjxbench.bench.grid import grid_outcomes
+from mjxbench.bench.grid import grid_outcomes, scaled_rollout
 from mjxbench.demos.filters import SmoothingConfig
-from mjxbench.eval.evaluator import STAGES, make_rollout
+from mjxbench.eval.evaluator import STAGES
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.sharding import batch_sharding
 
@@ -156,8 +156,10 @@ def evaluate_grid(env, policy, params, config: SweepConfig, timing: dict | None 
     """{outcome: (counts, seeds, rollouts)} of every trained setting on the same test placements."""
     c, s = len(config.counts), config.seeds
     flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(c * s, *a.shape[2:]), params)
-    rollout = make_rollout(env, policy, config.episode_steps, chunk_steps=25)
-    out = grid_outcomes(rollout, flat, config.eval_rollouts, seed=config.eval_seed, timing=timing)
+    # At magnitude 1 (the training range), the setting robustness varies: one grid program for both.
+    settings = (flat, np.ones(c * s, np.float32))
+    out = grid_outcomes(scaled_rollout(env, policy, config.episode_steps), settings, config.eval_rollouts,
+                        seed=config.eval_seed, timing=timing)
     return {k: v.reshape(c, s, config.eval_rollouts) for k, v in out.items()}
 
 

@@ -52,6 +52,10 @@ class Args:
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, steps_per_chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
 
+    def __post_init__(self):
+        if self.fixed_rollouts < 1:
+            raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
+
 
 def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
     """What a checkpoint must match to be resumed by this run."""
@@ -138,11 +142,11 @@ def main(args: Args) -> dict:
 
     policy = q_policy(env, trainer.net, trainer.encoder)
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
-    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
+    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
+                                                  fixed_rollouts=args.fixed_rollouts))
     result = evaluate_pooled(evaluator, per_run)
+    fixed = result.pop("fixed")
     random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
-    fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
-    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
     log.rates(len(history), result)
     log.rates(len(history), fixed, "eval_fixed")
     log.close()

@@ -48,6 +48,10 @@ class Args:
     tensorboard: bool = True  # write <out>/tensorboard event files (losses, throughput, evaluation)
     bc: BCConfig = BCConfig()
 
+    def __post_init__(self):
+        if self.fixed_rollouts < 1:
+            raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
+
 
 def main(args: Args) -> dict:
     t_start = time.perf_counter()
@@ -96,9 +100,9 @@ def main(args: Args) -> dict:
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
     env = make(args.scene, action_space=action_space, perturbation=args.perturbation, episode_steps=args.episode_steps)
     policy = bc_policy(env, problem.model, args.deadband)
-    result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
-    fixed_env = make(args.scene, action_space=action_space, perturbation="none", episode_steps=args.episode_steps)
-    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
+                                                               fixed_rollouts=args.fixed_rollouts)), per_seed)
+    fixed = result.pop("fixed")
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
                                 config=artifact_cfg, env=env, seed=0,
                                 extra={"trainer": "train_mlp", "run": 0,

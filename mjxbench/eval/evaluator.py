@@ -21,6 +21,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from mjxbench.envs.placements import check_purpose, placement_keys, stream
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import Policy
+from mjxbench.scenes.template import PerturbationConfig
 from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding, check_cpu_batch
 
 STAGES = ("pickup", "place", "align")
@@ -37,11 +38,17 @@ class EvalConfig:
     # Steps between checks that every rollout has finished (then the run stops early, with the
     # same outcomes); None steps every rollout for max_steps.
     check_every: int | None = 25
+    # Rollouts at the fixed placement (perturbation magnitude 0, placement keys 0, 1, ...) run in the
+    # same program as the perturbed ones, the magnitude passed as data: a fixed-placement column
+    # costs no second compiled program. Reported under "fixed"; 0: none.
+    fixed_rollouts: int = 0
 
     def __post_init__(self):
         check_purpose(self.purpose)
         if self.n_rollouts < 1:
             raise ValueError(f"n_rollouts={self.n_rollouts} must be >= 1.")
+        if self.fixed_rollouts < 0:
+            raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 0 (0: no fixed-placement rollouts).")
         if self.chunk_size is not None and self.chunk_size < 1:
             raise ValueError(f"chunk_size={self.chunk_size} must be >= 1 or None.")
         if self.max_steps is not None and self.max_steps < 1:
@@ -56,8 +63,10 @@ def rollout_keys(seed: int, indices: np.ndarray, purpose: str = "test") -> jax.A
 
 def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, label=None,
                  chunk_steps=None):
-    """-> fn(params, keys[B]) -> per-rollout outcome dict of [B] arrays, and with `record` the
-    trajectory ([B, max_steps, ...] leaves).
+    """-> fn(params, keys[B], magnitude=None) -> per-rollout outcome dict of [B] arrays, and with
+    `record` the trajectory ([B, max_steps, ...] leaves). `magnitude` ([B], optional) scales each
+    rollout's perturbation (`env.reset(key, magnitude)`: 0 is the fixed placement); without it the
+    program is exactly the one without the argument.
 
     The trajectory holds, per step, the observation the policy saw, its action, the metrics after
     the step, `valid` (the episode had not ended before this step) and `observe(state)` if given
@@ -84,7 +93,7 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
     # latched metrics stay as they were.
     hold_finished = jax.vmap(lambda hold, new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(hold, o, n), new, old))
 
-    def rollout(params, keys):
+    def rollout(params, keys, magnitude=None):
         def body(c, xs):
             state, carry, length, finished = c
             k, t = xs
@@ -106,7 +115,7 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
             return jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, n))(ks), 1, 0)
 
         k_reset, k_init, k_run = split(keys, 3)
-        state = reset(k_reset)
+        state = reset(k_reset) if magnitude is None else jax.vmap(env.reset)(k_reset, magnitude)
         carry = init(params, state.obs, k_init)
         # split(k, n)[t] does not depend on n, so padding to whole chunks keeps step t's key.
         step_keys = split(k_run, n_chunks * chunk)
@@ -162,7 +171,7 @@ class Evaluator:
                 f"devices={n_dev} but only {jax.local_device_count()} are visible; on CPU force more "
                 "with XLA_FLAGS=--xla_force_host_platform_device_count=N before JAX starts."
             )
-        chunk = config.chunk_size or config.n_rollouts
+        chunk = config.chunk_size or config.n_rollouts + config.fixed_rollouts
         if config.chunk_size is None and jax.default_backend() == "cpu":
             chunk = min(chunk, MAX_CPU_BATCH_PER_DEVICE * n_dev)  # larger batches hang XLA:CPU
         # Each device gets an equal share of a chunk; pad the chunk up to a multiple of devices.
@@ -172,31 +181,41 @@ class Evaluator:
         sharding = batch_sharding(n_dev)
         self.mesh = sharding.mesh
         self._replicated = NamedSharding(sharding.mesh, PartitionSpec())
-        self._run = jax.jit(batched, in_shardings=(self._replicated, sharding), out_shardings=sharding)
+        shardings = (self._replicated, sharding) + ((sharding,) if config.fixed_rollouts else ())
+        self._run = jax.jit(batched, in_shardings=shardings, out_shardings=sharding)
         self.compile_seconds: float | None = None
 
-    def outcomes(self, params) -> dict[str, np.ndarray]:
-        n = self.config.n_rollouts
+    def _all_outcomes(self, params) -> dict[str, np.ndarray]:
+        """Outcomes of the n_rollouts perturbed rollouts, then the fixed_rollouts fixed-placement ones."""
+        c = self.config
+        idx = np.concatenate([np.arange(c.n_rollouts), np.arange(c.fixed_rollouts)])
+        magnitude = np.concatenate([np.ones(c.n_rollouts), np.zeros(c.fixed_rollouts)]).astype(np.float32)
+        n = len(idx)
         # Params restored from a checkpoint are committed to one device; every device needs a copy.
         params = jax.device_put(params, self._replicated)
         parts = []
         for start in range(0, n, self.chunk):
-            idx = np.arange(start, start + self.chunk)
-            keys = rollout_keys(self.config.seed, idx, self.config.purpose)
+            # A last partial chunk is padded with the rollouts after it (dropped below), so every
+            # chunk has the compiled shape.
+            pad = np.arange(start, start + self.chunk)
+            keys = rollout_keys(c.seed, np.where(pad < n, idx[np.minimum(pad, n - 1)], pad), c.purpose)
+            args = (params, keys) + ((magnitude[np.minimum(pad, n - 1)],) if c.fixed_rollouts else ())
             t0 = time.perf_counter()
-            out = jax.device_get(self._run(params, keys))
+            out = jax.device_get(self._run(*args))
             if self.compile_seconds is None:
                 self.compile_seconds = time.perf_counter() - t0
             parts.append(out)
         return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
 
-    def evaluate(self, params) -> dict[str, Any]:
-        out = self.outcomes(params)
-        tol = self.env.task.tolerances
+    def outcomes(self, params) -> dict[str, np.ndarray]:
+        """{outcome: [n_rollouts]} of the perturbed test rollouts."""
+        return {k: v[: self.config.n_rollouts] for k, v in self._all_outcomes(params).items()}
+
+    def _summary(self, out: dict[str, np.ndarray], perturbation) -> dict[str, Any]:
         return {
             "scene": self.env.task.name,
             "action_space": self.env.action_space,
-            "n_rollouts": self.config.n_rollouts,
+            "n_rollouts": int(len(out["pickup"])),
             "seed": self.config.seed,
             "stream": stream(self.config.purpose, self.config.seed),
             "max_steps": self.max_steps,
@@ -205,10 +224,20 @@ class Evaluator:
             "peak_force": float(np.mean(out["peak_force"])),
             "peak_force_max": float(np.max(out["peak_force"])),
             "unstable": int(np.sum(out["unstable"])),
-            "tolerances": dataclasses.asdict(tol),
-            "perturbation": dataclasses.asdict(self.env.perturbation),
+            "tolerances": dataclasses.asdict(self.env.task.tolerances),
+            "perturbation": dataclasses.asdict(perturbation),
             "per_rollout": {k: np.asarray(v).tolist() for k, v in out.items()},
         }
+
+    def evaluate(self, params) -> dict[str, Any]:
+        """The perturbed rollouts' rates and outcomes; with fixed_rollouts, theirs under "fixed"."""
+        out = self._all_outcomes(params)
+        n = self.config.n_rollouts
+        result = self._summary({k: v[:n] for k, v in out.items()}, self.env.perturbation)
+        if self.config.fixed_rollouts:
+            # Magnitude 0 draws the unperturbed placement: the "none" perturbation, exactly.
+            result["fixed"] = self._summary({k: v[n:] for k, v in out.items()}, PerturbationConfig.none())
+        return result
 
 
 def evaluate(env, policy: Policy, params=None, **config) -> dict[str, Any]:
@@ -216,18 +245,20 @@ def evaluate(env, policy: Policy, params=None, **config) -> dict[str, Any]:
     return Evaluator(env, policy, EvalConfig(**config)).evaluate(params)
 
 
-def evaluate_pooled(evaluator: Evaluator, params_per_seed: Sequence[Any]) -> dict[str, Any]:
-    """Evaluator results of each seed's params, pooled: stage blocks over all seeds' rollouts.
-
-    -> the first seed's result dict (scene, tolerances, perturbation, ...) with "pickup"/"place"/
-    "align" replaced by pooled rates and "per_seed" holding each seed's own rates.
-    """
-    results = [evaluator.evaluate(p) for p in params_per_seed]
-    pooled = dict(results[0])
-    rollouts = [r.pop("per_rollout") for r in results]
-    pooled.pop("per_rollout")
+def pool(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Evaluator results of one evaluation per seed, pooled: the first seed's result dict (scene,
+    tolerances, perturbation, ...) with "pickup"/"place"/"align" replaced by rates over all seeds'
+    rollouts, "per_seed" holding each seed's own rates (and "fixed" pooled the same way)."""
+    pooled = {k: v for k, v in results[0].items() if k not in ("per_rollout", "fixed")}
     for stage in STAGES:
-        pooled[stage] = rate_with_ci(np.concatenate([np.asarray(r[stage], bool) for r in rollouts]))
+        pooled[stage] = rate_with_ci(np.concatenate([np.asarray(r["per_rollout"][stage], bool) for r in results]))
     pooled["per_seed"] = [{s: r[s]["rate"] for s in STAGES} for r in results]
     pooled["n_seeds"] = len(results)
+    if "fixed" in results[0]:
+        pooled["fixed"] = pool([r["fixed"] for r in results])
     return pooled
+
+
+def evaluate_pooled(evaluator: Evaluator, params_per_seed: Sequence[Any]) -> dict[str, Any]:
+    """Evaluator results of each seed's params, pooled (see `pool`)."""
+    return pool([evaluator.evaluate(p) for p in params_per_seed])
