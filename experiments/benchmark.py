@@ -109,6 +109,10 @@ def quick(args: Args) -> Args:
 
 
 QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4)
+# The HRL row at CI size trains offline only: its online phase is the DQN row's code with the HRL
+# encoder, which would be a second online program to compile (~1.5-2 min here at load 4-6).
+QUICK_HRL = dataclasses.replace(QUICK_DQN, online_iterations=0)
+QUICK_VLA_STEPS = 60  # Stage II evaluation episode length at CI size (the desk expert places in ~60)
 
 
 def collect(args: Args, scene: str, n: int, action_space: str, images: bool = False) -> pathlib.Path:
@@ -159,7 +163,7 @@ def stage1_runs(args: Args, scene: str) -> dict[str, tuple]:
                                                            out=args.runs / f"{scene}_mlp_ee"))}
     if args.quick:
         short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, steps_per_chunk=100))),
-                 train_dqn.Args: lambda a: dataclasses.replace(a, dqn=QUICK_DQN)}
+                 train_dqn.Args: lambda a: dataclasses.replace(a, dqn=QUICK_DQN if a.agent == "dqn" else QUICK_HRL)}
         runs = {name: (main, short[type(a)](a)) for name, (main, a) in runs.items()}
     return {name: runs[name] for name in names}
 
@@ -186,7 +190,9 @@ def stage2(args: Args) -> list[pathlib.Path]:
                                                eval_rollouts=args.eval_rollouts, out=args.runs / f"{scene}_{variant}",
                                                resume=args.resume, tensorboard=False)
             if args.quick:
-                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5))
+                # Short rollouts too: a VLA rollout step runs the backbone on both cameras.
+                run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5),
+                                               eval_max_steps=QUICK_VLA_STEPS)
             result = run(args, f"{scene}_{variant}", finetune_flow_head.main, run_args)
             written.append(record(args, "table2", f"{scene}_{variant}", result, run_args))
             if args.checkpoints is not None:
