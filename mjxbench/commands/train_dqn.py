@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, q_policy, run_keys, select_alpha
+from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, run_keys, select_alpha
 from mjxbench.agents.hrl import HRLConfig, make_hrl
 from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
@@ -26,7 +26,7 @@ from mjxbench.learn.loop import run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
-from mjxbench.eval.report import format_rate
+from mjxbench.eval.report import format_rate, print_training_summary
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
@@ -51,6 +51,10 @@ class Args:
     tensorboard: bool = True  # write <out>/tensorboard event files (losses, online success, throughput, evaluation)
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, steps_per_chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
+
+    def __post_init__(self):
+        if self.fixed_rollouts < 1:
+            raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
 
 
 def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
@@ -136,13 +140,13 @@ def main(args: Args) -> dict:
                        "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
                       title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
 
-    policy = q_policy(env, trainer.net, trainer.encoder)
+    policy, _ = artifact.build(args.agent, artifact_cfg, env)
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
-    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed))
+    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
+                                                  fixed_rollouts=args.fixed_rollouts))
     result = evaluate_pooled(evaluator, per_run)
+    fixed = result.pop("fixed")
     random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
-    fixed_env = make(args.scene, action_space="joint_delta", perturbation="none", episode_steps=args.episode_steps)
-    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_run)
     log.rates(len(history), result)
     log.rates(len(history), fixed, "eval_fixed")
     log.close()
@@ -171,13 +175,7 @@ def main(args: Args) -> dict:
         **provenance(args),
     )
     path = write_result_json(args.out / "result.json", result)
-    print(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):")
-    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}  "
-          f"(random policy: pickup {format_rate(random_result['pickup'])})")
-    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
-    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
-          f"{'yes' if overfit['overfit'] else 'no'} (TD loss train {overfit['final_train_loss']:.3g}, "
-          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
-    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
-    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
+    print_training_summary(f"{args.agent.upper()} on {args.scene} (alpha={choice['alpha']:g}, {len(runs)} seed(s) x {args.eval_rollouts} rollouts):", result, "TD loss",
+                           {"result": path, "curves": args.out / "curves.png", "artifact": policy_path},
+                           f"  (random policy: pickup {format_rate(random_result['pickup'])})")
     return result

@@ -14,14 +14,14 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents.mlp_bc import BCConfig, artifact_config, bc_policy, make_bc, overfit_signal, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, artifact_config, make_bc, overfit_signal, seed_keys
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
 from mjxbench.learn.loop import run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
-from mjxbench.eval.report import format_rate
+from mjxbench.eval.report import print_training_summary
 from mjxbench.policies import artifact
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
@@ -47,6 +47,10 @@ class Args:
     checkpoint_every: int = 5
     tensorboard: bool = True  # write <out>/tensorboard event files (losses, throughput, evaluation)
     bc: BCConfig = BCConfig()
+
+    def __post_init__(self):
+        if self.fixed_rollouts < 1:
+            raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
 
 
 def main(args: Args) -> dict:
@@ -95,10 +99,10 @@ def main(args: Args) -> dict:
 
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
     env = make(args.scene, action_space=action_space, perturbation=args.perturbation, episode_steps=args.episode_steps)
-    policy = bc_policy(env, problem.model, args.deadband)
-    result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed)), per_seed)
-    fixed_env = make(args.scene, action_space=action_space, perturbation="none", episode_steps=args.episode_steps)
-    fixed = evaluate_pooled(Evaluator(fixed_env, policy, EvalConfig(n_rollouts=args.fixed_rollouts, seed=args.eval_seed)), per_seed)
+    policy, _ = artifact.build("mlp", artifact_cfg, env)
+    result = evaluate_pooled(Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
+                                                               fixed_rollouts=args.fixed_rollouts)), per_seed)
+    fixed = result.pop("fixed")
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
                                 config=artifact_cfg, env=env, seed=0,
                                 extra={"trainer": "train_mlp", "run": 0,
@@ -124,12 +128,6 @@ def main(args: Args) -> dict:
         **provenance(args),
     )
     path = write_result_json(args.out / "result.json", result)
-    print(f"MLP on {args.scene} ({args.seeds} seed(s) x {args.eval_rollouts} rollouts):")
-    print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}")
-    print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
-    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
-          f"{'yes' if overfit['overfit'] else 'no'} (loss train {overfit['final_train_loss']:.3g}, "
-          f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
-    print(f"  trained in {train_seconds:.0f}s, total {result['wall_seconds']:.0f}s; wrote {path} and {args.out / 'curves.png'}")
-    print(f"  policy artifact: {policy_path}  (python experiments/evaluate.py --policy {policy_path})")
+    print_training_summary(f"MLP on {args.scene} ({args.seeds} seed(s) x {args.eval_rollouts} rollouts):", result, "loss",
+                           {"result": path, "curves": args.out / "curves.png", "artifact": policy_path})
     return result
