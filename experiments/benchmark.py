@@ -55,6 +55,7 @@ from mjxbench.eval import report
 from mjxbench.policies import reference
 from mjxbench.policies.artifact import default_command
 from mjxbench.provenance import write_result_json
+from mjxbench.vla.train import TrainConfig
 
 VARIANTS = ("pi0", "pi05", "openvla")
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
@@ -84,6 +85,9 @@ class Args:
     n_demos_ground: int = 200
     scenes: tuple[str, ...] = ("desk", "ground")  # Stage II scenes
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
+    # Stage II heads' training (finetune_flow_head.py's defaults, sized for its CPU default run).
+    vla_train: TrainConfig = TrainConfig()
+    image_collect_batch: int = 10  # Stage II demonstrations collected per batch (more on a GPU)
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
     # Stage I keeps demonstrations reaching this stage; None: RL_DEMO_REQUIRE's per scene.
     rl_demo_require: Literal["pickup", "place", "align"] | None = None
@@ -127,7 +131,7 @@ def collect(args: Args, scene: str, n: int, action_space: str, images: bool = Fa
     """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
     name = f"{scene}{n}_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
     # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
-    cfg = (CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images
+    cfg = (CollectConfig(batch_size=min(n, args.image_collect_batch), max_steps=200, image_size=64) if images
            else CollectConfig(require=require))
     return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
                                                              action_space=action_space, collect=cfg))
@@ -198,7 +202,7 @@ def stage2(args: Args) -> list[pathlib.Path]:
         for variant in args.variants:
             run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
                                                eval_rollouts=args.eval_rollouts, out=args.runs / f"{scene}_{variant}",
-                                               resume=args.resume, tensorboard=False)
+                                               resume=args.resume, tensorboard=False, train=args.vla_train)
             if args.quick:
                 # Short rollouts too: a VLA rollout step runs the backbone on both cameras.
                 run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5),
