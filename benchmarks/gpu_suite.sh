@@ -14,9 +14,9 @@
 # still-warm machine carries the copy benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/) and
 # unpacks it into /tmp/site (`tar -xzf .gpu/vla/minilm.tar.gz -C /tmp/site`) before `paper2`.
 #
-# collect2, then table2 --scenes desk, then table2 --scenes ground: Table 2 at the paper's 100 desk /
-# 200 ground demonstrations, one call each on the warm machine (wheels in the first, the text
-# encoder from the second on).
+# collect2, then table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground
+# demonstrations in calls on the warm machine (the wheels in the first, the text encoder in the
+# second; a head a call stopped resumes in the next).
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
 # 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
 # (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
@@ -64,15 +64,19 @@ sysinfo() {
 # finetune_flow_head.py's CPU default (1000 steps at batch 32 is ~4 passes over 100 desk demos).
 STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse --resume)
 
-# The paper protocol's trainer runs and result JSONs, and the trained policies' artifacts (inference
-# parameters, a few MiB each) to ship from the CPU; $OUT gets one archive per call (its file limit).
-paper() {
-  step "benchmark --stage $1" $((END - SECONDS - 20)) python3 experiments/benchmark.py --stage "$1" \
-    --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data" "${@:2}"
+# The paper protocol's trainer runs and result JSONs; then archive() puts them, and the trained
+# policies' artifacts (inference parameters, a few MiB each, shipped from the CPU), into one file
+# under $OUT (its file limit).
+paper_run() {
+  step "benchmark --stage $*" $((END - SECONDS - 20)) python3 experiments/benchmark.py --stage "$@" \
+    --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data"
+}
+archive() {
   (cd "$RUNS" && find results bench \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -path '*/artifact/*' \) \
     2>/dev/null | grep -v -e /checkpoints/ -e /demos/ -e /tensorboard/ | tar -czf "$OUT/paper_stage$1.tar.gz" -T -) 2>>"$LOG"
   log "archived $(tar -tzf "$OUT/paper_stage$1.tar.gz" | grep -c 'json$') JSON files"
 }
+paper() { paper_run "$@"; archive "$1"; }
 
 log "part=$part on $(hostname), OUT=$OUT"
 sysinfo
@@ -88,11 +92,15 @@ case $part in
     step train_throughput 110 python3 benchmarks/train_throughput.py --num-envs 1024 4096 --out "$OUT/train_gpu.json"
     ;;
   collect2)  # Stage II's image stores (no heads: they need the text encoder of a following call), then DQN throughput
-    step collect2 380 python3 experiments/benchmark.py --stage 2 --variants --scenes desk ground "${STAGE2_GPU[@]}" \
-      --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data" "${@:2}"
+    paper_run 2 --variants --scenes desk ground "${STAGE2_GPU[@]}" "${@:2}"
     step train_throughput 170 python3 benchmarks/train_throughput.py --num-envs 4096 8192 --out "$OUT/train_gpu.json"
     ;;
-  table2) paper 2 "${STAGE2_GPU[@]}" "${@:2}" ;;
+  table2)  # each argument one head as scene:variant (e.g. desk:pi0), in that order, while the call lasts
+    for job in "${@:2}"; do
+      paper_run 2 --scenes "${job%%:*}" --variants "${job##*:}" "${STAGE2_GPU[@]}"
+    done
+    archive 2
+    ;;
   paper) paper all "${@:2}" ;;
   paper1) paper 1 "${@:2}" ;;
   paper2) paper 2 "${@:2}" ;;
