@@ -1,22 +1,22 @@
 #!/usr/bin/env bash
 # The GPU rows of benchmarks/RESULTS.md in one lent-GPU call (issue 10, item 6; issue 12, item 7).
 #
-#   bash benchmarks/gpu_suite.sh [suite | paper|paper1|paper2 [benchmark.py flags]]
+#   bash benchmarks/gpu_suite.sh [suite | collect2 | table2 SCENE:VARIANT... | paper|paper1|paper2 [benchmark.py flags]]
 #
 # The device tool sends the session's checkout plus the ignored paths named in `carry`, so the
 # wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg: 64 MiB per call) go
 # into an ignored .gpu/whl/, this script (if the checkout lacks it) into .gpu/overlay/, and the
-# command on the device is (carry [".gpu/whl", ".gpu/overlay"]):
+# command on the device is (carry [".gpu/whl", ".gpu/overlay"]; the overlay only for a checkout without this script):
 #   cp -r .gpu/overlay/. . && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
 #     --target /tmp/site .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
 #     MPLBACKEND=Agg PYTHONUNBUFFERED=1; bash benchmarks/gpu_suite.sh suite
-# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: a following call on the
-# still-warm machine carries the copy benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/) and
-# unpacks it into /tmp/site (`tar -xzf .gpu/vla/minilm.tar.gz -C /tmp/site`) before `paper2`.
+# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: carry instead the 0.3 MiB
+# text pack benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/text_pack.npz) and export
+# MJXBENCH_TEXT_PACK=$PWD/.gpu/vla/text_pack.npz.
 #
-# collect2, then table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground
-# demonstrations in calls on the warm machine (the wheels in the first, the text encoder in the
-# second; a head a call stopped resumes in the next).
+# table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground demonstrations, the
+# heads in that order (each collects its scene's store if missing; a head a call stopped resumes in
+# the next call on the warm machine). collect2: the stores only, then DQN throughput.
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
 # 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
 # (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
@@ -91,7 +91,7 @@ case $part in
       --out "$OUT/eval_gpu.json"
     step train_throughput 110 python3 benchmarks/train_throughput.py --num-envs 1024 4096 --out "$OUT/train_gpu.json"
     ;;
-  collect2)  # Stage II's image stores (no heads: they need the text encoder of a following call), then DQN throughput
+  collect2)  # Stage II's image stores, then DQN throughput
     paper_run 2 --variants --scenes desk ground "${STAGE2_GPU[@]}" "${@:2}"
     step train_throughput 170 python3 benchmarks/train_throughput.py --num-envs 4096 8192 --out "$OUT/train_gpu.json"
     ;;

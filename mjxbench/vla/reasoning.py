@@ -65,7 +65,7 @@ def subtask_vocabulary(subtasks: tuple[str, ...]) -> dict[str, np.ndarray]:
         padded[row, : len(s)] = s
     ids = np.unique(np.concatenate([padded.ravel(), [0]]))
     local = np.searchsorted(ids, padded)
-    table = np.asarray(enc.variables["params"]["word"]["embedding"])[ids]
+    table = enc.word_rows(ids)
     return {"ids": ids, "embed": table.astype(np.float32), "inputs": local[:, :-1], "targets": local[:, 1:]}
 
 
