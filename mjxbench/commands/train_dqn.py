@@ -32,12 +32,19 @@ from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 
+# HRL needs more than DQN's 10: its high level regresses the grasp pose from 8 training episodes
+# to 1.4 cm on held-out ones (the touch tolerance is 1.2 cm), and 155 validation steps cannot tell
+# its alphas apart (0.57 vs 0.56 agreement; the one chosen, 10, then picked up 0/16). With 30: 0.8
+# cm, 0.78 vs 0.58, and 100% pickups on 16 test placements (benchmarks/RESULTS.md, 2026-12-15).
+DEFAULT_DEMOS = {"dqn": 10, "hrl": 30}
+
+
 @dataclasses.dataclass(frozen=True)
 class Args:
     scene: str = "desk"
     agent: Literal["dqn", "hrl"] = "dqn"
     demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
-    n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
+    n_demos: int | None = None  # demonstrations to use (default: collect DEFAULT_DEMOS[agent], or all of --demos)
     demo_seed: int = 0
     seeds: int = 1  # training seeds (each alpha of --dqn.alphas is run with every seed)
     out: pathlib.Path = pathlib.Path("runs/dqn")
@@ -76,7 +83,7 @@ def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
 def main(args: Args) -> dict:
     t_start = time.perf_counter()
     env = make(args.scene, action_space="joint_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
-    n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
+    n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else DEFAULT_DEMOS[args.agent]
     episodes, demo_info = load_demos(env, args.demos, n_demos, args.demo_seed)
     if demo_info["action_space"] != "joint_delta":
         print(f"warning: {args.demos} was collected in {demo_info['action_space']!r}; its joint_delta labels are "
