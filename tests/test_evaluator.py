@@ -3,9 +3,6 @@
 import dataclasses
 import json
 import pathlib
-import subprocess
-import sys
-import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -75,7 +72,7 @@ def test_params_committed_to_one_device_evaluate_alike(evaluator):
 def test_known_subset_gives_its_rate(env, evaluator):
     keys = rollout_keys(0, np.arange(N))
     # The evaluator's own key split: reset uses the first of three.
-    starts = jax.vmap(lambda k: env.reset(jax.random.split(k, 3)[0]).obs["object"][0])(keys)
+    starts = jax.jit(jax.vmap(lambda k: env.reset(jax.random.split(k, 3)[0]).obs["object"][0]))(keys)
     right = np.asarray(starts) > float(env._piece_start[0][0])
     assert 0 < right.sum() < N
     r = evaluator.evaluate(jnp.int32(EXPERT_IF_RIGHT))
@@ -140,27 +137,14 @@ def _assert_same_outcomes(a, b, atol=1e-2):
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-3, atol=atol, err_msg=k)
 
 
-def test_two_forced_host_devices_match_one(env, evaluator, tmp_path):
-    """Sharding the rollouts over 2 CPU devices gives the same per-rollout outcomes."""
-    script = textwrap.dedent(
-        f"""
-        import os, json
-        os.environ["MJXBENCH_HOST_DEVICES"] = "2"
-        import mjxbench, jax, jax.numpy as jnp
-        assert jax.local_device_count() == 2
-        from mjxbench.envs import make
-        from mjxbench.eval.evaluator import EvalConfig, Evaluator
-        from mjxbench.policies import random_policy
-        env = make("desk", perturbation="paper")
-        ev = Evaluator(env, random_policy(env), EvalConfig(n_rollouts={N}, seed=0, max_steps=20, devices=2))
-        out = ev.outcomes(None)
-        json.dump({{k: v.tolist() for k, v in out.items()}}, open({str(tmp_path / "out.json")!r}, "w"))
-        """
-    )
-    subprocess.run([sys.executable, "-c", script], check=True, timeout=900)
-    sharded = json.load(open(tmp_path / "out.json"))
-    single = Evaluator(env, random_policy(env), EvalConfig(n_rollouts=N, seed=0, max_steps=20, devices=1)).outcomes(None)
-    _assert_same_outcomes(single, {k: np.asarray(v, dtype=np.asarray(single[k]).dtype) for k, v in sharded.items()})
+def test_two_host_devices_match_one(env):
+    """Sharding the rollouts over 2 CPU devices (conftest forces them) gives the same per-rollout outcomes."""
+    assert jax.local_device_count() == 2
+    config = dict(n_rollouts=N, seed=0, max_steps=20)
+    sharded = Evaluator(env, random_policy(env), EvalConfig(**config, devices=2))
+    assert len(sharded.mesh.devices.flat) == 2
+    single = Evaluator(env, random_policy(env), EvalConfig(**config, devices=1)).outcomes(None)
+    _assert_same_outcomes(single, sharded.outcomes(None))
 
 
 def test_switch_policy_acts_as_the_indexed_policy_and_keeps_the_others_carries(env):
