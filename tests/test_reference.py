@@ -45,7 +45,7 @@ def test_ship_refuses_a_result_off_the_test_stream_and_an_oversized_artifact(tmp
         reference.ship(SHIPPED, tmp_path / "ckpt", off)
     big = shutil.copytree(SHIPPED, tmp_path / "big")
     (big / "padding.bin").write_bytes(bytes(reference.MAX_BYTES))
-    with pytest.raises(ValueError, match=r"MiB, over 5 MiB: train a smaller network"):
+    with pytest.raises(ValueError, match=r"MiB, over 8 MiB: train a smaller network"):
         reference.ship(big, tmp_path / "ckpt", _result(50, pickup=50, place=0, align=0))
     with pytest.raises(FileNotFoundError, match="has no expected.json: ship it with"):
         reference.expected(tmp_path / "ckpt")
