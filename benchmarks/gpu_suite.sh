@@ -15,8 +15,8 @@
 # MJXBENCH_TEXT_PACK=$PWD/.gpu/vla/text_pack.npz.
 #
 # table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground demonstrations, the
-# heads in that order (each collects its scene's store if missing; a head a call stopped resumes in
-# the next call on the warm machine). collect2: the stores only, then DQN throughput.
+# heads in that order (each collects its scene's store if missing; a head a call stopped is trained
+# again by the next call on the warm machine, the stores and finished heads kept). collect2: the stores only, then DQN throughput.
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
 # 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
 # (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
@@ -62,7 +62,8 @@ sysinfo() {
 
 # Stage II on a GPU: the paper's demonstrations collected 50 at a time, and heads trained longer than
 # finetune_flow_head.py's CPU default (1000 steps at batch 32 is ~4 passes over 100 desk demos).
-STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse --resume)
+# Not --resume: it refuses a head with no checkpoint yet, and 4000 steps retrain in under a minute there.
+STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse)
 
 # The paper protocol's trainer runs and result JSONs; then archive() puts them, and the trained
 # policies' artifacts (inference parameters, a few MiB each, shipped from the CPU), into one file
