@@ -18,7 +18,11 @@ Stages (``--stages``, each resumable; rerun the same command after a crash):
 
 ``--init PATH`` (an artifact or policy checkpoint of a pretrained head) skips pretraining.
 Fine-tuned heads keep the pretrained head's normalisers (the corpus spans the paper scenes'
-ranges); heads from scratch fit theirs on their own demonstrations.
+ranges); heads from scratch fit theirs on their own demonstrations. ``--refit-norms`` fits the
+fine-tuned heads' normalisers on their demonstrations too, as ``finetune_flow_head.py --from`` does:
+for a head trained on the other paper scene (cross-scene transfer, e.g. ``--init
+checkpoints/desk_pi0 --scene ground``), whose normalisers span that scene's ranges only.
+The comparison is also written as a markdown table beside the JSON (same name, ``.md``).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from mjxbench.demos.corpus import collect_corpus
 from mjxbench.demos.dataset import Dataset
 from mjxbench.demos.expert import ExpertConfig
 from mjxbench.envs import make
+from mjxbench.eval.report import format_rate
 from mjxbench.eval.evaluator import rollout_keys
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.scenes.corpus import CorpusConfig, generate_tasks
@@ -91,6 +96,7 @@ class Args:
     result: pathlib.Path | None = None  # the comparison JSON; None: <out>/comparison.json
     evaluate: bool = True  # False: only train the compare heads (e.g. from scratch while the corpus is collected)
     demo_seed: int = 0  # the train/validation split of every training set
+    refit_norms: bool = False  # fine-tuned heads fit their normalisers on the demonstrations (see above)
     data: vdata.DataConfig = vdata.DataConfig()
 
 
@@ -130,7 +136,7 @@ def stage_corpus(args: Args) -> list[dict]:
 
 def build_variant(args: Args):
     overrides = {} if args.variant == "openvla" else {"horizon": args.horizon}
-    return make_variant(args.variant, state_dim=vdata.STATE_DIM, **overrides)
+    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.wrist_force), **overrides)
 
 
 def replan_every(args: Args) -> int:
@@ -147,6 +153,7 @@ def stage_pretrain(args: Args) -> pathlib.Path:
     head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data, args.demo_seed)
     policy_meta = {"scene": args.scene, "image_size": args.image_size, "wrist_size": args.image_size,
                    "backbone": args.data.backbone, "replan_every": replan_every(args), "lockstep": True,
+                   "wrist_force": args.data.wrist_force,
                    "instruction": get_task(args.scene).instruction, "pretrained_on": "generated task corpus",
                    "held_out": ["desk", "ground"], "corpus_tasks": len(stores), "corpus_episodes": frames.n_episodes,
                    "corpus_frames": len(frames), "train_steps": args.pretrain.steps, **_summary(trained),
@@ -164,7 +171,7 @@ def eval_setup(args: Args, variant):
     env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size,
                     render_every=replan_every(args))
     policy = make_vla_policy(variant, replan_every(args), args.data.backbone,
-                             {"agent": args.image_size, "wrist": args.image_size})
+                             {"agent": args.image_size, "wrist": args.image_size}, wrist_force=args.data.wrist_force)
     shared = vla_params(None, env.task.instruction, args.data.backbone)
     del shared["head"]
     return env, policy, shared
@@ -209,7 +216,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
                         collect=CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps,
                                               image_size=args.image_size))
     ds = Dataset(collect_to_store(store))
-    norms = None if base_head is None else (base_head["state_norm"], base_head["action_norm"])
+    norms = None if base_head is None or args.refit_norms else (base_head["state_norm"], base_head["action_norm"])
     conditions = [{"method": "pretrained (zero-shot)", "n_demos": 0}]
     heads = [base_head]
     longest = 0
@@ -246,12 +253,29 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         "rows": rows, **provenance(args),
     }
     path = write_result_json(args.result or args.out / "comparison.json", payload)
-    pct = lambda b: f"{100 * b['rate']:.0f}% [{100 * b['ci'][0]:.0f}, {100 * b['ci'][1]:.0f}]"  # noqa: E731
-    for row in rows:
-        print(f"  {row['method']:>22} n={row['n_demos']:>2}: pickup {pct(row['pickup'])}  place {pct(row['place'])}"
-              f"  align {pct(row['align'])}")
-    print(f"wrote {path} (evaluation {eval_seconds:.0f}s)")
+    md = comparison_table(payload)
+    path.with_suffix(".md").write_text(md + "\n")
+    print(md)
+    print(f"wrote {path}, {path.with_suffix('.md')} (evaluation {eval_seconds:.0f}s)")
     return payload
+
+
+def comparison_table(payload: dict) -> str:
+    """The compare stage's rows as markdown: one line per head, rates with 95% Wilson intervals."""
+    base = pathlib.Path(payload["pretrained"]).name
+    lines = [f"| Head ({payload['variant']} on {payload['scene']}, from `{base}`) | Demos | Train / val loss | "
+             f"Pickup | Place | Align |", "|---|---|---|---|---|---|"]
+    for row in payload["rows"]:
+        lines.append(f"| {row['method']} | {row['n_demos']} | {_losses(row)} | {format_rate(row['pickup'])} | "
+                     f"{format_rate(row['place'])} | {format_rate(row['align'])} |")
+    return "\n".join(lines)
+
+
+def _losses(row: dict) -> str:
+    if row.get("final_train_loss") is None:  # the base head, not trained here
+        return "-"
+    val = row.get("final_val_loss")
+    return f"{row['final_train_loss']:.3f} / {'-' if val is None else f'{val:.3f}'}"
 
 
 def main(args: Args):

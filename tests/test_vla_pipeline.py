@@ -185,6 +185,40 @@ def test_policy_runs_in_the_evaluator(trained, env, tmp_path):
     assert all(np.isfinite(result["per_rollout"]["final_distance"]))
 
 
+def test_wrist_force_input_round_trips(store, frames, env, trained, tmp_path):
+    """DataConfig.wrist_force appends the wrist force/torque to the head's state; the policy reads
+    obs["force"] and its artifact records the input, so the loaded policy acts on it."""
+    cfg = vdata.DataConfig(wrist_force=True)
+    forced = vdata.load_frames(store, None, cfg)
+    assert forced.state.shape == (len(frames), vdata.state_dim(True)) == (len(frames), vdata.STATE_DIM + 6)
+    np.testing.assert_array_equal(forced.state[:, : vdata.STATE_DIM], frames.state)
+    raw = np.concatenate([store.load(p, ["obs/force"])["obs/force"] for p in range(len(store))])
+    np.testing.assert_allclose(forced.state[:, vdata.STATE_DIM :], raw)
+    assert np.abs(raw).max() > 0  # the sensor reads the cup and panel
+    variant = make_variant("pi0", **{**TINY, "state_dim": vdata.state_dim(True)})
+    with pytest.raises(ValueError, match="DataConfig.wrist_force=True"):
+        vdata.training_batch(frames, variant, *vdata.fit_normalizers(frames))
+    with pytest.raises(ValueError, match="wrist_force=False.*--data.no-wrist-force"):
+        finetune_flow_head.build_variant(finetune_flow_head.Args(from_=trained["policy_dir"], data=cfg))
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), *vdata.fit_normalizers(forced, cfg))
+    meta = {"scene": "desk", "image_size": SIZE, "wrist_size": SIZE, "backbone": "efficientnet_lite0",
+            "replan_every": 4, "lockstep": True, "wrist_force": True}
+    save_policy(tmp_path / "policy", 0, variant, head, meta)
+    path = export_artifact(tmp_path / "policy", tmp_path / "artifact")
+    spec = artifact.read_spec(path)
+    assert spec.config["wrist_force"] is True and "force" in spec.obs_spec
+    assert restore_policy(path)[0].config.state_dim == vdata.STATE_DIM + 6
+    vision_env = artifact.env_for(path, env)
+    policy, params = artifact.load(path, vision_env)
+    obs = jax.jit(vision_env.reset)(jax.random.PRNGKey(0)).obs
+    key = jax.random.PRNGKey(1)
+    carry = policy.init(params, obs, key)
+    apply = jax.jit(policy.apply)
+    # Same images, pose and noise: only the wrist reading differs, so only it moves the action.
+    pushed = {**obs, "force": obs["force"] + np.array([0.0, 0.0, -30.0, 0.0, 0.0, 2.0], np.float32)}
+    assert not np.allclose(apply(params, obs, carry, key)[0], apply(params, pushed, carry, key)[0])
+
+
 def test_clear_errors(tmp_path, episodes, env, trained):
     no_images = _store(tmp_path / "noimg", episodes, env, images=False)
     with pytest.raises(ValueError, match="no camera images.*--collect.image-size"):

@@ -6,7 +6,8 @@ An episode store (`mjxbench.demos.dataset`) recorded with camera images becomes,
   the store in ``<store>/features/<backbone>_<H>x<W>/`` (one ``.npy`` per camera plus a
   manifest of the episodes it covers, so a store that grew or a smaller selection reuses it);
 - the instruction's sentence embedding (``mjxbench.vla.text``);
-- the proprio state :func:`proprio` (cup position, orientation, suction command; ``STATE_DIM``);
+- the proprio state :func:`proprio` (cup position, orientation, suction command; ``STATE_DIM``),
+  with ``DataConfig.wrist_force`` also the wrist force/torque sensor (``FORCE_DIM`` more);
 - the previous action (zeros at the episode start, as the chunked policy's carry);
 - a subtask phase label for pi0.5 (:func:`phase_labels`);
 
@@ -59,6 +60,9 @@ ACTION_DIM = 7
 # one to the other; whether the panel is attached is not recorded in the store (the wrist camera
 # shows it).
 STATE_DIM = 10
+# The wrist force/torque sensor (obs "force": fx, fy, fz, tx, ty, tz), appended to the state when
+# DataConfig.wrist_force is set: the modality the RL agents' observation has and the heads lack.
+FORCE_DIM = 6
 _SUCTION = 6  # action column of the suction command
 
 
@@ -73,6 +77,9 @@ class DataConfig:
     min_half_range: float = 0.05
     val_fraction: float = 0.1  # episodes held out for the validation loss (0: none)
     feature_batch: int = 64  # images per backbone call while caching
+    # Append the wrist force/torque (FORCE_DIM) to the state: the head's state_dim becomes
+    # state_dim(cfg) and the policy reads obs["force"] (recorded in its checkpoint and artifact).
+    wrist_force: bool = False
 
     def __post_init__(self):
         if self.place_radius <= 0:
@@ -90,16 +97,24 @@ class DataConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def proprio(ee: jax.Array, suction_cmd: jax.Array) -> jax.Array:
-    """(..., STATE_DIM) state from the cup pose ee (..., 7: pos, quat wxyz) and suction (...,)."""
+def state_dim(wrist_force: bool) -> int:
+    """Size of the state :func:`proprio` builds (with or without the wrist force/torque)."""
+    return STATE_DIM + FORCE_DIM * bool(wrist_force)
+
+
+def proprio(ee: jax.Array, suction_cmd: jax.Array, force: jax.Array | None = None) -> jax.Array:
+    """(..., state_dim) state from the cup pose ee (..., 7: pos, quat wxyz), suction (...,) and,
+    when given, the wrist force/torque (..., FORCE_DIM) appended last."""
     rot = quat_to_mat(jnp.asarray(ee[..., 3:]))
     parts = [jnp.asarray(ee[..., :3]), rot[..., :, 0], rot[..., :, 1], jnp.asarray(suction_cmd)[..., None]]
+    if force is not None:
+        parts.append(jnp.asarray(force, jnp.float32))
     return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
 
 
-def obs_state(obs: dict) -> jax.Array:
+def obs_state(obs: dict, wrist_force: bool = False) -> jax.Array:
     """The state of an env observation (obs["suction"][0] is the command in force)."""
-    return proprio(obs["ee"], obs["suction"][..., 0])
+    return proprio(obs["ee"], obs["suction"][..., 0], obs["force"] if wrist_force else None)
 
 
 def previous_actions(actions: np.ndarray) -> np.ndarray:
@@ -271,18 +286,20 @@ def load_frames(ds: Dataset, n: int | None = None, cfg: DataConfig = DataConfig(
     feats = cached_features(ds, positions, cfg)
     texts = [ds.instructions[p] for p in positions]
     table = dict(zip(dict.fromkeys(texts), embed_instructions(list(dict.fromkeys(texts))), strict=True))
-    parts = {k: [] for k in ("instruction", "ee", "suction", "action", "prev_action", "phase")}
+    parts = {k: [] for k in ("instruction", "ee", "suction", "force", "action", "prev_action", "phase")}
     for p in tqdm(positions, desc=f"load demos {ds.path.name}", unit="ep", leave=False):
-        ep = ds.load(p, ["obs/ee", "obs/suction", "obs/object", "action/ee_delta", "stage/pickup"])
+        ep = ds.load(p, ["obs/ee", "obs/suction", "obs/object", "obs/force", "action/ee_delta", "stage/pickup"])
         parts["instruction"].append(np.broadcast_to(table[texts[p]], (ep.length, table[texts[p]].shape[-1])))
         parts["ee"].append(ep["obs/ee"])
         parts["suction"].append(suction_command(ep))
+        parts["force"].append(ep["obs/force"])
         parts["action"].append(ep["action/ee_delta"].astype(np.float32))
         parts["prev_action"].append(previous_actions(ep["action/ee_delta"]))
         parts["phase"].append(phase_labels(ep, cfg.place_radius))
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     # One call over all frames: per-episode calls would compile the jnp ops once per length.
-    state = np.asarray(proprio(arrays.pop("ee"), arrays.pop("suction")))
+    force = arrays.pop("force")
+    state = np.asarray(proprio(arrays.pop("ee"), arrays.pop("suction"), force if cfg.wrist_force else None))
     return Frames(
         agent_image=feats["agent"],
         wrist_image=feats["wrist"],
@@ -331,7 +348,8 @@ def training_batch(
     if frames.state.shape[-1] != c.state_dim:
         raise ValueError(
             f"frames carry a {frames.state.shape[-1]}-d state but {variant.name}'s head expects "
-            f"state_dim={c.state_dim}; build the variant with state_dim={STATE_DIM}"
+            f"state_dim={c.state_dim}; build the variant with state_dim={frames.state.shape[-1]}, or set "
+            f"DataConfig.wrist_force={c.state_dim == state_dim(True)} as the head was trained"
         )
     if frames.agent_image.shape[-1] != c.image_dim:
         raise ValueError(

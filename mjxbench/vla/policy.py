@@ -131,9 +131,11 @@ def _check_images(obs, cameras, sizes: Mapping[str, int]):
 
 def make_vla_policy(
     variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None,
-    lockstep: bool = True,
+    lockstep: bool = True, wrist_force: bool = False,
 ) -> Policy:
     """Policy for ``VisionEnv`` observations; params from :func:`vla_params`.
+
+    ``wrist_force``: the head's state carries the wrist force/torque (``DataConfig.wrist_force``).
 
     ``image_sizes`` ({"agent": S, "wrist": S}) makes a wrong camera size fail at trace time
     instead of silently feeding the head features of pictures it never saw. ``lockstep``: see
@@ -167,7 +169,7 @@ def make_vla_policy(
         replan = carry["step"] % replan_every == 0
         images = {cam: obs[f"images/{cam}"] for cam in cameras}
         obs_features = cond(replan, features, stale, params["backbone"], images)
-        state = obs_state(obs)
+        state = obs_state(obs, wrist_force)
         obs_features["state"] = state
         obs_features["instruction"] = jnp.broadcast_to(
             params["instruction"], (*state.shape[:-1], variant.config.text_dim)
@@ -305,9 +307,14 @@ def vision_env(env, stored: Mapping[str, Any]) -> VisionEnv:
     return VisionEnv(env, int(stored["image_size"]), int(stored["wrist_size"]), render_every)
 
 
+def wrist_force(stored: Mapping[str, Any]) -> bool:
+    """Whether a stored policy's state carries the wrist force/torque (those stored before the key: no)."""
+    return bool(stored.get("wrist_force", False))
+
+
 def stored_policy(variant, stored: Mapping[str, Any]) -> Policy:
     return make_vla_policy(variant, int(stored["replan_every"]), stored["backbone"], image_sizes(stored),
-                           lockstep(stored))
+                           lockstep(stored), wrist_force(stored))
 
 
 def wrap_env(env, checkpoint) -> VisionEnv:
@@ -338,9 +345,11 @@ def load_policy(env, checkpoint) -> tuple[Policy, dict]:
 
 
 # -- the artifact families (pi0, pi05, openvla) ------------------------------------------------------
-def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool) -> dict:
+def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool,
+                    wrist_force: bool = False) -> dict:
     return {"variant": variant_spec(variant), "image_size": int(sizes["agent"]), "wrist_size": int(sizes["wrist"]),
-            "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep)}
+            "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep),
+            "wrist_force": bool(wrist_force)}
 
 
 def _build_artifact(config, env):
@@ -365,6 +374,7 @@ def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path
     variant, head, meta = restore_policy(checkpoint)
     sizes = image_sizes(meta)
     env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"])
-    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta))
-    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep")}
+    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta),
+                             wrist_force(meta))
+    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep", "wrist_force")}
     return save_artifact(out, family=variant.name, params=head, config=config, env=env, command=command, extra=extra)

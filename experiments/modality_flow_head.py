@@ -1,0 +1,103 @@
+"""Modality matching (issue 12 item 4): a VLA head with the wrist force/torque as an extra input
+against the same head with its default inputs.
+
+    python experiments/modality_flow_head.py --scene desk --variant pi0 --n-demos 30 --eval-rollouts 50 \
+        --out runs/modality --result results/modality/desk_pi0_force.json
+
+Both heads train on the same demonstrations (one image store, ``<out>/<scene><n>`` unless
+``--demos``, with one backbone-feature cache), with the same optimiser steps, seed and split, and
+are evaluated on the same test placements; only ``DataConfig.wrist_force`` differs (the head's
+state gains the 6 force/torque readings, ``mjxbench.vla.data``). Each arm is a full
+``finetune_flow_head.py`` run under ``<out>/<scene>_<variant>_<arm>`` (resumable, its own
+artifact, which records ``wrist_force`` so ``experiments/evaluate.py`` rebuilds the same inputs).
+Writes ``--result`` (JSON: both arms' Table 2 rows, config, seed, git revision, versions) and
+the markdown table beside it (same name, ``.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Literal
+
+import tyro
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+from mjxbench.commands import finetune_flow_head as ft
+from mjxbench.eval.report import format_rate
+from mjxbench.learn.loop import run_cli
+from mjxbench.provenance import provenance, write_result_json
+from mjxbench.vla import data as vdata
+from mjxbench.vla.train import TrainConfig
+
+ARMS = {"default": False, "wrist_force": True}
+KEPT = ("pickup", "place", "align", "episode_length", "peak_force", "n_rollouts", "seed", "final_train_loss",
+        "final_val_loss", "train_seconds", "train_steps_per_second", "eval_seconds", "chunk_latency", "artifact",
+        "checkpoint", "git_rev")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    scene: str = "desk"
+    variant: Literal["pi0", "pi05", "openvla"] = "pi0"
+    demos: pathlib.Path | None = None  # an image store; None: collect --n-demos into <out>/<scene><n>
+    n_demos: int = 30
+    demo_seed: int = 0
+    out: pathlib.Path = pathlib.Path("runs/modality")
+    result: pathlib.Path = pathlib.Path("results/modality/desk_pi0_force.json")
+    eval_rollouts: int = 50
+    eval_seed: int = 0
+    eval_max_steps: int | None = None  # None: twice the longest demonstration (finetune_flow_head's rule)
+    train: TrainConfig = TrainConfig()
+    data: vdata.DataConfig = vdata.DataConfig()
+
+
+def arm_args(args: Args, demos: pathlib.Path, wrist_force: bool, arm: str) -> ft.Args:
+    return ft.Args(scene=args.scene, variant=args.variant, demos=demos, n_demos=args.n_demos,
+                   demo_seed=args.demo_seed, out=args.out / f"{args.scene}_{args.variant}_{arm}",
+                   eval_rollouts=args.eval_rollouts, eval_seed=args.eval_seed, eval_max_steps=args.eval_max_steps,
+                   latency_calls=3, tensorboard=False, train=args.train,
+                   data=dataclasses.replace(args.data, wrist_force=wrist_force))
+
+
+def demo_store(args: Args) -> pathlib.Path:
+    if args.demos is not None:
+        return args.demos
+    # finetune_flow_head collects into <its out>/demos: one store both arms read.
+    collecting = dataclasses.replace(arm_args(args, None, False, "default"), out=args.out / f"{args.scene}{args.n_demos}")
+    return ft.get_demos(collecting)[0].path
+
+
+def table(payload: dict) -> str:
+    lines = [f"| Inputs ({payload['variant']}, {payload['scene']}, {payload['n_demos']} demos) | State dim | "
+             "Train / val loss | Pickup | Place | Align |", "|---|---|---|---|---|---|"]
+    for row in payload["rows"]:
+        lines.append(f"| {row['inputs']} | {row['state_dim']} | {row['final_train_loss']:.3f} / "
+                     f"{row['final_val_loss']:.3f} | {format_rate(row['pickup'])} | {format_rate(row['place'])} | "
+                     f"{format_rate(row['align'])} |")
+    return "\n".join(lines)
+
+
+def main(args: Args) -> dict:
+    t0 = time.perf_counter()
+    demos = demo_store(args)
+    rows = []
+    for arm, force in ARMS.items():
+        result = ft.main(arm_args(args, demos, force, arm))
+        rows.append({"inputs": arm, "wrist_force": force, "state_dim": vdata.state_dim(force),
+                     **{k: result[k] for k in KEPT if k in result}})
+    payload = {"scene": args.scene, "variant": args.variant, "n_demos": args.n_demos, "demos": str(demos),
+               "rows": rows, "wall_seconds": time.perf_counter() - t0,
+               "command": "python experiments/modality_flow_head.py " + " ".join(sys.argv[1:]), **provenance(args)}
+    path = write_result_json(args.result, payload)
+    md = table(payload)
+    path.with_suffix(".md").write_text(md + "\n")
+    print(md)
+    print(f"wrote {path} and {path.with_suffix('.md')} in {payload['wall_seconds']:.0f}s")
+    return payload
+
+
+if __name__ == "__main__":
+    run_cli(main, tyro.cli(Args))
