@@ -18,24 +18,19 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-import sys
 import time
 from typing import Literal
 
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+from mjxbench.bench.modality import arm_row, write_comparison
 from mjxbench.commands import finetune_flow_head as ft
-from mjxbench.eval.report import format_rate
 from mjxbench.learn.loop import run_cli
-from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.vla.train import TrainConfig
 
 ARMS = {"default": False, "wrist_force": True}
-KEPT = ("pickup", "place", "align", "episode_length", "peak_force", "n_rollouts", "seed", "final_train_loss",
-        "final_val_loss", "train_seconds", "train_steps_per_second", "eval_seconds", "chunk_latency", "artifact",
-        "checkpoint", "git_rev")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,33 +65,15 @@ def demo_store(args: Args) -> pathlib.Path:
     return ft.get_demos(collecting)[0].path
 
 
-def table(payload: dict) -> str:
-    lines = [f"| Inputs ({payload['variant']}, {payload['scene']}, {payload['n_demos']} demos) | State dim | "
-             "Train / val loss | Pickup | Place | Align |", "|---|---|---|---|---|---|"]
-    for row in payload["rows"]:
-        lines.append(f"| {row['inputs']} | {row['state_dim']} | {row['final_train_loss']:.3f} / "
-                     f"{row['final_val_loss']:.3f} | {format_rate(row['pickup'])} | {format_rate(row['place'])} | "
-                     f"{format_rate(row['align'])} |")
-    return "\n".join(lines)
-
-
 def main(args: Args) -> dict:
     t0 = time.perf_counter()
     demos = demo_store(args)
-    rows = []
-    for arm, force in ARMS.items():
-        result = ft.main(arm_args(args, demos, force, arm))
-        rows.append({"inputs": arm, "wrist_force": force, "state_dim": vdata.state_dim(force),
-                     **{k: result[k] for k in KEPT if k in result}})
-    payload = {"scene": args.scene, "variant": args.variant, "n_demos": args.n_demos, "demos": str(demos),
-               "rows": rows, "wall_seconds": time.perf_counter() - t0,
-               "command": "python experiments/modality_flow_head.py " + " ".join(sys.argv[1:]), **provenance(args)}
-    path = write_result_json(args.result, payload)
-    md = table(payload)
-    path.with_suffix(".md").write_text(md + "\n")
-    print(md)
-    print(f"wrote {path} and {path.with_suffix('.md')} in {payload['wall_seconds']:.0f}s")
-    return payload
+    rows = [arm_row(arm, vdata.state_dim(force), ft.main(arm_args(args, demos, force, arm)))
+            for arm, force in ARMS.items()]
+    meta = {"learner": f"{args.variant} flow head", "scene": args.scene, "variant": args.variant,
+            "n_demos": args.n_demos, "eval": {"n_rollouts": args.eval_rollouts, "seed": args.eval_seed},
+            "demos": str(demos)}
+    return write_comparison(rows, meta, args.result, args, time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

@@ -219,6 +219,44 @@ def test_wrist_force_input_round_trips(store, frames, env, trained, tmp_path):
     assert not np.allclose(apply(params, obs, carry, key)[0], apply(params, pushed, carry, key)[0])
 
 
+def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):
+    """BCConfig.agent_image: the MLP's observation gains the backbone's agent-view features (cached
+    from the store in training, from the rendered view at test time); the artifact records it, rebuilds
+    an env that renders the agent view only, and the loaded policy acts on the image."""
+    from mjxbench.agents import mlp_bc
+    from mjxbench.learn.demos import demo_steps
+    from mjxbench.learn.features import feature_size
+
+    feats = vdata.cached_features(store, [0, 1])["agent"]
+    images = np.split(feats, [store.lengths[0]])
+    plain, seen = demo_steps(episodes), demo_steps(episodes, images=images)
+    assert seen.obs.shape == (len(plain.obs), feature_size(env.n_joints) + 1280)
+    np.testing.assert_array_equal(seen.obs[:, : plain.obs.shape[1]], plain.obs)
+    with pytest.raises(ValueError, match="frames per episode"):
+        demo_steps(episodes, images=images[::-1])
+    bc = mlp_bc.BCConfig(agent_image=True)
+    problem = mlp_bc.make_bc(seen, seen, bc)
+    image = {"backbone": "efficientnet_lite0", "image_size": SIZE}
+    config = mlp_bc.artifact_config(problem, bc.hidden, "ee_delta", image=image)
+    assert "agent_image" not in mlp_bc.artifact_config(problem, bc.hidden, "ee_delta")  # default: as before
+    params = problem.params(problem.fitter.init(jax.random.PRNGKey(0)))
+    vision_env = mlp_bc.image_env(config, env)
+    assert vision_env.cameras == ("agent",)
+    path = artifact.save(tmp_path / "mlp", family="mlp", params=params, config=config, env=vision_env)
+    spec = artifact.read_spec(path)
+    assert spec.config["agent_image"] == image
+    assert "images/agent" in spec.obs_spec and "images/wrist" not in spec.obs_spec
+    with pytest.raises(artifact.ArtifactError, match=r"obs\['images/agent'\].*env absent"):
+        artifact.load(path, env)
+    policy, loaded = artifact.load(path, artifact.env_for(path, env))
+    obs = jax.jit(vision_env.reset)(jax.random.PRNGKey(0)).obs
+    key = jax.random.PRNGKey(1)
+    apply = jax.jit(lambda o: policy.apply(loaded, o, policy.init(loaded, o, key), key)[0])
+    # Same state, another picture: only the image features move the action.
+    flipped = {**obs, "images/agent": obs["images/agent"][::-1]}
+    assert not np.allclose(apply(obs), apply(flipped))
+
+
 def test_clear_errors(tmp_path, episodes, env, trained):
     no_images = _store(tmp_path / "noimg", episodes, env, images=False)
     with pytest.raises(ValueError, match="no camera images.*--collect.image-size"):

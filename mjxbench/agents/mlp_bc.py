@@ -22,6 +22,12 @@ Executing the predicted joint motion, in either action space:
   realises that motion (for the 7-joint Panda, up to the null-space component, which does not
   move the cup).
 
+With `BCConfig.agent_image` the observation vector also holds the frozen backbone's pooled
+features of the agent-view image (`mjxbench.vla.backbone`, the VLA heads' encoder), cached from a
+demonstration store with images and computed from the rendered view at test time: the VLA heads'
+modality given to the MLP (issue 12, modality matching). Its artifact records the backbone and
+image size; the backbone's weights are loaded by name (`deploy`), not stored.
+
 The supervised fitter (`make_fit`) is shared with the hierarchical agent's subgoal network.
 """
 
@@ -157,6 +163,8 @@ class BCConfig:
     val_fraction: float = 0.2  # demonstrations held out (whole episodes)
     smoothing: SmoothingConfig = SmoothingConfig()
     overfit_tolerance: float = 0.05
+    # Append the frozen backbone's agent-view features to the observation (needs demos with images).
+    agent_image: bool = False
 
     def __post_init__(self):
         if self.suction_weight < 0:
@@ -244,17 +252,27 @@ def lattice_action(residual, dq, suction_on, suction_cmd, step: float, deadband:
     return jnp.where(switch, suction_action, move).astype(jnp.int32), paid
 
 
-def bc_policy(env, model: MLP, deadband: float = 0.5) -> Policy:
-    """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space."""
+def bc_policy(env, model: MLP, deadband: float = 0.5, image: dict | None = None) -> Policy:
+    """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space.
+
+    ``image`` ({"backbone": name, "image_size": S}): the MLP also reads the backbone's features of
+    ``obs["images/agent"]``; params are then {"bc": BCParams, "backbone": its variables}.
+    """
     if env.action_space not in ctl.ACTION_SPACES:
         raise ValueError(f"the MLP policy acts in one of {ctl.ACTION_SPACES}, got action_space={env.action_space!r}")
     if not 0 < deadband <= 1:
         raise ValueError(f"deadband={deadband} must be in (0, 1] (a fraction of the lattice step)")
     n = env.n_joints
+    backbone = None if image is None else _backbone(image["backbone"])
 
-    def predict(params: BCParams, obs):
-        out = model.apply(params.net, params.obs_norm.normalize(obs_features(obs)))
-        return params.dq_norm.unnormalize(out[:n]), out[n] > 0
+    def predict(params, obs):
+        if backbone is None:
+            bc, x = params, obs_features(obs)
+        else:
+            bc = params["bc"]
+            x = obs_features(obs, backbone.features(params["backbone"], obs["images/agent"][None])[0])
+        out = model.apply(bc.net, bc.obs_norm.normalize(x))
+        return bc.dq_norm.unnormalize(out[:n]), out[n] > 0
 
     if env.action_space == ctl.EE_DELTA:
         def act(params: BCParams, obs, key):
@@ -292,10 +310,34 @@ def fit_seeds(fitter: Fitter, train: dict, val: dict, seeds) -> tuple[FitState, 
 
 
 # -- the artifact family ---------------------------------------------------------------------------
-def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.5) -> dict:
-    """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`."""
+def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA, deadband: float = 0.5,
+                    image: dict | None = None) -> dict:
+    """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`;
+    ``image`` as `bc_policy` takes it (absent from the config of an agent without image features)."""
     return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
-            "action_space": action_space, "deadband": float(deadband)}
+            "action_space": action_space, "deadband": float(deadband), **({"agent_image": dict(image)} if image else {})}
+
+
+def _backbone(name: str):
+    from mjxbench.vla.backbone import get_backbone  # the frozen encoder: only agents with image features load it
+
+    return get_backbone(name)
+
+
+def image_env(config, env):
+    """``env`` with the agent view the artifact's MLP reads rendered every step (no wrist camera)."""
+    image = config.get("agent_image")
+    if image is None:
+        return env
+    from mjxbench.vla.policy import VisionEnv
+
+    return env if isinstance(env, VisionEnv) else VisionEnv(env, int(image["image_size"]), cameras=("agent",))
+
+
+def deploy(params: BCParams, config, env):
+    """The params `bc_policy` takes: the stored BCParams, with the backbone's variables beside them."""
+    image = config.get("agent_image")
+    return params if image is None else {"bc": params, "backbone": _backbone(image["backbone"]).variables()}
 
 
 def _build_artifact(config, env):
@@ -304,7 +346,8 @@ def _build_artifact(config, env):
     vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
     like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
                     Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
-    return bc_policy(env, model, float(config.get("deadband", 0.5))), like
+    return bc_policy(env, model, float(config.get("deadband", 0.5)), config.get("agent_image")), like
 
 
-register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py"))
+register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py",
+                       deploy=deploy, wrap_env=image_env))

@@ -92,10 +92,12 @@ def smoothed_motion(q: np.ndarray, suction_after: np.ndarray, smoothing) -> np.n
     return out
 
 
-def demo_steps(episodes: Sequence, smoothing=None) -> DemoSteps:
+def demo_steps(episodes: Sequence, smoothing=None, images: Sequence[np.ndarray] | None = None) -> DemoSteps:
     """DemoSteps of demonstrations (mjxbench.demos.dataset.Episode or anything indexable alike).
 
     `smoothing` is a mjxbench.demos.filters.SmoothingConfig (default: the paper's 25 x 2).
+    `images`: per episode, (T, D) frozen-backbone features of its agent view, appended to every
+    observation vector as `obs_features(obs, image)` appends them at test time.
     """
     from mjxbench.demos.filters import SmoothingConfig
 
@@ -109,12 +111,17 @@ def demo_steps(episodes: Sequence, smoothing=None) -> DemoSteps:
         raise ValueError(f"demonstrations mix scenes {sorted(scenes)} / arms with {sorted(n_joints)} joints; "
                          "train on one scene at a time")
     (n,) = n_joints
+    if images is not None and [len(x) for x in images] != [ep.length for ep in episodes]:
+        raise ValueError(f"images has {[len(x) for x in images]} frames per episode but the demonstrations have "
+                         f"{[ep.length for ep in episodes]}: pass the features of these episodes, in order")
     parts = []
     for i, ep in enumerate(episodes):
         t = ep.length
         if t < 2:
             raise ValueError(f"demonstration {i} (seed {ep.seed}) has {t} step; a transition needs 2")
         feats = episode_features(ep)
+        if images is not None:
+            feats = np.concatenate([feats, np.asarray(images[i], np.float32)], axis=1)
         q = np.asarray(ep["obs/joints"][:, :n], np.float64)
         suction_after = ep["action/ee_delta"][:, SUCTION_COLUMN] > 0
         cmd = suction_command(ep)

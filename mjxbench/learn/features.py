@@ -22,9 +22,11 @@ def feature_size(n_joints: int) -> int:
     return 6 + 2 * n_joints + 1 + 7
 
 
-def obs_features(obs: dict) -> jax.Array:
-    """(F,) observation vector of one env observation dict (env.reset/step `.obs`)."""
-    return jnp.concatenate([obs["force"], obs["joints"], obs["suction"][:1], obs["object"]]).astype(jnp.float32)
+def obs_features(obs: dict, image: jax.Array | None = None) -> jax.Array:
+    """(F,) observation vector of one env observation dict (env.reset/step `.obs`); ``image``: pooled
+    backbone features of its agent view (D,), appended last (an agent trained with image features)."""
+    parts = [obs["force"], obs["joints"], obs["suction"][:1], obs["object"]]
+    return jnp.concatenate(parts + ([] if image is None else [image])).astype(jnp.float32)
 
 
 def suction_command(episode) -> np.ndarray:

@@ -54,6 +54,9 @@ class VisionEnv:
     ``obs["images/agent"]`` (image_size x image_size x 3) and ``obs["images/wrist"]`` (wrist_size,
     default image_size) are rendered from ``state.data`` after reset and after every step.
 
+    ``cameras`` names the views rendered (default both; an RL agent with image features reads the
+    agent view only, ``mjxbench.agents.mlp_bc``).
+
     ``render_every`` k > 1 is for a policy that reads the cameras only when it replans, every k
     steps from the episode start (``make_vla_policy`` with ``replan_every`` k): the images are
     rendered after reset and after the steps that bring ``info["step"]`` to a multiple of k while
@@ -61,7 +64,8 @@ class VisionEnv:
     unchanged otherwise (``lockstep.lockstep_cond``: the rollouts of a batch render together).
     """
 
-    def __init__(self, env, image_size: int, wrist_size: int | None = None, render_every: int = 1):
+    def __init__(self, env, image_size: int, wrist_size: int | None = None, render_every: int = 1,
+                 cameras: tuple[str, ...] = ("agent", "wrist")):
         from mjxbench.envs.render import make_renderer
 
         wrist_size = image_size if wrist_size is None else wrist_size
@@ -70,19 +74,24 @@ class VisionEnv:
                 raise ValueError(f"VisionEnv {name}={size!r} must be an int >= 8 pixels.")
         if not isinstance(render_every, int) or render_every < 1:
             raise ValueError(f"VisionEnv render_every={render_every!r} must be an int >= 1 (1: every step).")
+        unknown = sorted(set(cameras) - {"agent", "wrist"})
+        if unknown or not cameras:
+            raise ValueError(f"VisionEnv cameras={cameras!r}: name one or both of 'agent', 'wrist'.")
         self.env = env
         self.image_size, self.wrist_size, self.render_every = image_size, wrist_size, render_every
-        self._render = {
-            "agent": make_renderer(env.mj_model, "agentview", image_size, image_size),
-            "wrist": make_renderer(env.mj_model, "wrist", wrist_size, wrist_size),
-        }
+        self.cameras = tuple(cameras)
+        views = {"agent": ("agentview", image_size), "wrist": ("wrist", wrist_size)}
+        self._render = {cam: make_renderer(env.mj_model, views[cam][0], views[cam][1], views[cam][1])
+                        for cam in self.cameras}
 
     @property
     def identity(self) -> str | None:
         """The wrapped env's identity with what the renderers add (`mjxbench.programs`)."""
         inner = env_identity(self.env)
+        # Both cameras (the default) keep the identity VisionEnvs had before ``cameras`` existed.
+        views = () if self.cameras == ("agent", "wrist") else (self.cameras,)
         return None if inner is None else fingerprint("VisionEnv", inner, self.image_size, self.wrist_size,
-                                                      self.render_every)
+                                                      self.render_every, *views)
 
     def __getattr__(self, name):
         # Only reached for attributes VisionEnv lacks: task, action_space, episode_steps, ...

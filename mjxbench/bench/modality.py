@@ -1,0 +1,53 @@
+"""Modality matching (issue 12 item 4): one learner with an extra input against its default inputs.
+
+Each arm is a full training run of the learner's own command on the same demonstrations, budget
+and seed, evaluated on the same test placements; only the input option differs (the flow head's
+``DataConfig.wrist_force``, the MLP's ``BCConfig.agent_image``). ``write_comparison`` keeps every
+arm's Table 2 quantities and writes the JSON (with provenance) and its markdown table.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from mjxbench.eval.report import format_rate
+from mjxbench.provenance import provenance, write_result_json
+
+KEPT = ("pickup", "place", "align", "episode_length", "peak_force", "n_rollouts", "seed", "final_train_loss",
+        "final_val_loss", "train_seconds", "train_steps_per_second", "eval_seconds", "chunk_latency", "artifact",
+        "checkpoint", "wall_seconds")
+
+
+def arm_row(inputs: str, obs_dim: int, result: Mapping[str, Any]) -> dict:
+    """One arm: its input option, observation size and the kept quantities of its trainer's result."""
+    return {"inputs": inputs, "obs_dim": int(obs_dim), **{k: result[k] for k in KEPT if k in result}}
+
+
+def table(payload: Mapping[str, Any]) -> str:
+    lines = [f"| {payload['learner']} inputs ({payload['scene']}, {payload['n_demos']} demos) | Input dim | "
+             "Train / val loss | Pickup | Place | Align |", "|---|---|---|---|---|---|"]
+    for row in payload["rows"]:
+        lines.append(f"| {row['inputs']} | {row['obs_dim']} | {row['final_train_loss']:.3f} / "
+                     f"{row['final_val_loss']:.3f} | {format_rate(row['pickup'])} | {format_rate(row['place'])} | "
+                     f"{format_rate(row['align'])} |")
+    return "\n".join(lines)
+
+
+def write_comparison(rows: Sequence[dict], meta: Mapping[str, Any], path, args, seconds: float) -> dict:
+    """Write ``path`` (JSON: rows, meta, the command, provenance of ``args``) and ``path`` .md.
+
+    ``meta`` names the learner, scene, n_demos and eval {"n_rollouts", "seed"} the arms shared."""
+    payload = {**meta, "rows": list(rows), "wall_seconds": seconds,
+               "command": "python " + " ".join([pathlib.Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+               **provenance(args)}
+    path = write_result_json(path, payload)
+    md = table(payload)
+    path.with_suffix(".md").write_text(
+        md + f"\n\n95% Wilson intervals, {meta['eval']['n_rollouts']} test placements each (seed {meta['eval']['seed']}). "
+        f"Command (git {payload['git_rev'][:12]}, {seconds:.0f} s wall):\n\n    {payload['command']}\n")
+    print(md)
+    print(f"wrote {path} and {path.with_suffix('.md')} in {seconds:.0f}s")
+    return payload
