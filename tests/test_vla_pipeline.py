@@ -242,6 +242,8 @@ def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):
     params = problem.params(problem.fitter.init(jax.random.PRNGKey(0)))
     vision_env = mlp_bc.image_env(config, env)
     assert vision_env.cameras == ("agent",)
+    # The evaluator's fixed placement resets with a perturbation magnitude (0): passed through.
+    assert jax.eval_shape(vision_env.reset, jax.random.PRNGKey(0), 0.0).obs["images/agent"].shape == (SIZE, SIZE, 3)
     path = artifact.save(tmp_path / "mlp", family="mlp", params=params, config=config, env=vision_env)
     spec = artifact.read_spec(path)
     assert spec.config["agent_image"] == image

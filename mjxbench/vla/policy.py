@@ -102,8 +102,9 @@ class VisionEnv:
     def _images(self, data) -> dict:
         return {f"images/{cam}": render(data)[0] for cam, render in self._render.items()}
 
-    def reset(self, rng):
-        state = self.env.reset(rng)
+    def reset(self, rng, magnitude=None):
+        # magnitude: the wrapped env's perturbation scale (the evaluator's fixed placement passes 0).
+        state = self.env.reset(rng) if magnitude is None else self.env.reset(rng, magnitude)
         return state.replace(obs={**state.obs, **self._images(state.data)})
 
     def step(self, state, action):
