@@ -54,6 +54,9 @@ class VisionEnv:
     ``obs["images/agent"]`` (image_size x image_size x 3) and ``obs["images/wrist"]`` (wrist_size,
     default image_size) are rendered from ``state.data`` after reset and after every step.
 
+    ``cameras`` names the views rendered (default both; an RL agent with image features reads the
+    agent view only, ``mjxbench.agents.mlp_bc``).
+
     ``render_every`` k > 1 is for a policy that reads the cameras only when it replans, every k
     steps from the episode start (``make_vla_policy`` with ``replan_every`` k): the images are
     rendered after reset and after the steps that bring ``info["step"]`` to a multiple of k while
@@ -61,7 +64,8 @@ class VisionEnv:
     unchanged otherwise (``lockstep.lockstep_cond``: the rollouts of a batch render together).
     """
 
-    def __init__(self, env, image_size: int, wrist_size: int | None = None, render_every: int = 1):
+    def __init__(self, env, image_size: int, wrist_size: int | None = None, render_every: int = 1,
+                 cameras: tuple[str, ...] = ("agent", "wrist")):
         from mjxbench.envs.render import make_renderer
 
         wrist_size = image_size if wrist_size is None else wrist_size
@@ -70,19 +74,24 @@ class VisionEnv:
                 raise ValueError(f"VisionEnv {name}={size!r} must be an int >= 8 pixels.")
         if not isinstance(render_every, int) or render_every < 1:
             raise ValueError(f"VisionEnv render_every={render_every!r} must be an int >= 1 (1: every step).")
+        unknown = sorted(set(cameras) - {"agent", "wrist"})
+        if unknown or not cameras:
+            raise ValueError(f"VisionEnv cameras={cameras!r}: name one or both of 'agent', 'wrist'.")
         self.env = env
         self.image_size, self.wrist_size, self.render_every = image_size, wrist_size, render_every
-        self._render = {
-            "agent": make_renderer(env.mj_model, "agentview", image_size, image_size),
-            "wrist": make_renderer(env.mj_model, "wrist", wrist_size, wrist_size),
-        }
+        self.cameras = tuple(cameras)
+        views = {"agent": ("agentview", image_size), "wrist": ("wrist", wrist_size)}
+        self._render = {cam: make_renderer(env.mj_model, views[cam][0], views[cam][1], views[cam][1])
+                        for cam in self.cameras}
 
     @property
     def identity(self) -> str | None:
         """The wrapped env's identity with what the renderers add (`mjxbench.programs`)."""
         inner = env_identity(self.env)
+        # Both cameras (the default) keep the identity VisionEnvs had before ``cameras`` existed.
+        views = () if self.cameras == ("agent", "wrist") else (self.cameras,)
         return None if inner is None else fingerprint("VisionEnv", inner, self.image_size, self.wrist_size,
-                                                      self.render_every)
+                                                      self.render_every, *views)
 
     def __getattr__(self, name):
         # Only reached for attributes VisionEnv lacks: task, action_space, episode_steps, ...
@@ -93,8 +102,9 @@ class VisionEnv:
     def _images(self, data) -> dict:
         return {f"images/{cam}": render(data)[0] for cam, render in self._render.items()}
 
-    def reset(self, rng):
-        state = self.env.reset(rng)
+    def reset(self, rng, magnitude=None):
+        # magnitude: the wrapped env's perturbation scale (the evaluator's fixed placement passes 0).
+        state = self.env.reset(rng) if magnitude is None else self.env.reset(rng, magnitude)
         return state.replace(obs={**state.obs, **self._images(state.data)})
 
     def step(self, state, action):
@@ -131,9 +141,11 @@ def _check_images(obs, cameras, sizes: Mapping[str, int]):
 
 def make_vla_policy(
     variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None,
-    lockstep: bool = True,
+    lockstep: bool = True, wrist_force: bool = False,
 ) -> Policy:
     """Policy for ``VisionEnv`` observations; params from :func:`vla_params`.
+
+    ``wrist_force``: the head's state carries the wrist force/torque (``DataConfig.wrist_force``).
 
     ``image_sizes`` ({"agent": S, "wrist": S}) makes a wrong camera size fail at trace time
     instead of silently feeding the head features of pictures it never saw. ``lockstep``: see
@@ -167,7 +179,7 @@ def make_vla_policy(
         replan = carry["step"] % replan_every == 0
         images = {cam: obs[f"images/{cam}"] for cam in cameras}
         obs_features = cond(replan, features, stale, params["backbone"], images)
-        state = obs_state(obs)
+        state = obs_state(obs, wrist_force)
         obs_features["state"] = state
         obs_features["instruction"] = jnp.broadcast_to(
             params["instruction"], (*state.shape[:-1], variant.config.text_dim)
@@ -305,9 +317,14 @@ def vision_env(env, stored: Mapping[str, Any]) -> VisionEnv:
     return VisionEnv(env, int(stored["image_size"]), int(stored["wrist_size"]), render_every)
 
 
+def wrist_force(stored: Mapping[str, Any]) -> bool:
+    """Whether a stored policy's state carries the wrist force/torque (those stored before the key: no)."""
+    return bool(stored.get("wrist_force", False))
+
+
 def stored_policy(variant, stored: Mapping[str, Any]) -> Policy:
     return make_vla_policy(variant, int(stored["replan_every"]), stored["backbone"], image_sizes(stored),
-                           lockstep(stored))
+                           lockstep(stored), wrist_force(stored))
 
 
 def wrap_env(env, checkpoint) -> VisionEnv:
@@ -338,9 +355,11 @@ def load_policy(env, checkpoint) -> tuple[Policy, dict]:
 
 
 # -- the artifact families (pi0, pi05, openvla) ------------------------------------------------------
-def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool) -> dict:
+def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool,
+                    wrist_force: bool = False) -> dict:
     return {"variant": variant_spec(variant), "image_size": int(sizes["agent"]), "wrist_size": int(sizes["wrist"]),
-            "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep)}
+            "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep),
+            "wrist_force": bool(wrist_force)}
 
 
 def _build_artifact(config, env):
@@ -365,6 +384,7 @@ def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path
     variant, head, meta = restore_policy(checkpoint)
     sizes = image_sizes(meta)
     env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"])
-    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta))
-    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep")}
+    config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta),
+                             wrist_force(meta))
+    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep", "wrist_force")}
     return save_artifact(out, family=variant.name, params=head, config=config, env=env, command=command, extra=extra)
