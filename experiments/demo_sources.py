@@ -22,8 +22,7 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-import benchmark
-from mjxbench.commands import collect_demos
+from mjxbench.commands import benchmark, collect_demos
 from mjxbench.learn.loop import run_cli
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.demos.dataset import Dataset, EpisodeWriter
@@ -83,7 +82,7 @@ def main(args: Args) -> list[dict]:
     for source, store in stores.items():
         bench = benchmark.Args(eval_rollouts=args.rollouts, agents=args.agents, runs=args.runs / source,
                                resume=args.resume)
-        for agent, (train, run_args) in benchmark.stage1_runs(bench, store).items():
+        for agent, (train, run_args) in benchmark.stage1_runs(bench, args.scene, {"joint_delta": store}).items():
             result = benchmark.finished(run_args) if args.reuse else None
             result = result if result is not None else train(run_args)
             kept = {k: v for k, v in result.items() if k not in ("history", "subgoal_history")}

@@ -3,7 +3,6 @@ sample-efficiency sweep's pieces on constructed data: the masked sampler, the mi
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import jax
@@ -11,13 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-import benchmark  # noqa: E402
-
-from mjxbench.agents.mlp_bc import FitConfig, make_fit  # noqa: E402
-from mjxbench.agents.networks import MLP  # noqa: E402
-from mjxbench.bench import compare, sweep  # noqa: E402
+from mjxbench.agents.mlp_bc import FitConfig, make_fit
+from mjxbench.agents.networks import MLP
+from mjxbench.bench import compare, sweep
+from mjxbench.commands import benchmark
 
 STAGES = ("pickup", "place", "align")
 PNG = b"\x89PNG\r\n\x1a\n"

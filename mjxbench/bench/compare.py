@@ -30,7 +30,8 @@ from mjxbench.envs import make
 from mjxbench.eval.evaluator import STAGES
 from mjxbench.policies import artifact
 
-FAMILIES = {"RL": "table1", "VLA": "table2"}
+# Result directories per family: Stage I writes table1/ (desk) and table1_<scene>/ (ground, ...).
+FAMILIES = {"RL": "table1*", "VLA": "table2"}
 COLUMNS = ("Family", "Policy", "Pickup", "Place", "Align", "Demos (trained / 80% pickup)", "Train time",
            "Parameters", "Latency median / max", "Peak force mean / max", "Pickup at 2x range")
 
@@ -38,7 +39,7 @@ COLUMNS = ("Family", "Policy", "Pickup", "Place", "Align", "Demos (trained / 80%
 def load_rows(root: pathlib.Path) -> list[dict]:
     rows = []
     for family, table in FAMILIES.items():
-        for path in sorted((root / table).glob("*.json")):
+        for path in sorted(root.glob(f"{table}/*.json")):
             data = json.loads(path.read_text())
             rows.append({"family": family, "name": path.stem, "file": str(path.relative_to(root)), "data": data})
     return rows

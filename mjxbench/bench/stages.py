@@ -1,7 +1,7 @@
 """The benchmark's stages beyond Tables 1 and 2, called by experiments/benchmark.py:
 
     --stage sweep       sample efficiency: success vs 10, 20, ..., 200 demonstrations per learner
-                        (mjxbench.bench.sweep), -> <out>/sweep/desk.{json,md,png}
+                        (mjxbench.bench.sweep), -> <out>/sweep/<scene>.{json,md,png} per scene of --rl-scenes
     --stage robustness  success vs perturbation magnitude of the shipped policies in --policies, and
                         the DQN noise-injection ablation (Stage I's DQN, noise off and on; off reuses
                         Stage I's run under --stage all or --reuse), -> <out>/robustness/
@@ -22,6 +22,7 @@ import time
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.commands import collect_demos, train_dqn
 from mjxbench.agents.dqn import NoiseConfig
+from mjxbench.demos.collect import CollectConfig
 from mjxbench.learn.demos import load_demos
 from mjxbench.bench import compare, robustness, sweep
 from mjxbench.envs import make
@@ -58,17 +59,34 @@ def run(args, name: str, main, run_args) -> dict:
     return result
 
 
-def joint_store(args, n: int) -> pathlib.Path:
-    """The desk joint_delta expert store of `n` demonstrations under --data, collected if missing,
-    as Stage I collects its own (experiments/benchmark.py collect: the same name and settings)."""
-    return collect_demos.collect_to_store(collect_demos.Args(
-        scene="desk", n_demos=n, out=args.data / f"desk{n}_joint_delta", action_space="joint_delta"))
+# The stage Stage I's (and the sweep's) demonstrations must reach, per scene (default align). The joint_delta expert
+# lifts the ground panel in 16 of 16 test placements but inserts it in none (0 of 400 collection
+# attempts aligned: the 0.1 rad lattice), so ground's demonstrations are the ones that pick up.
+RL_DEMO_REQUIRE = {"ground": "pickup"}
 
 
-def desk_demos(args) -> pathlib.Path:
-    """The store the sweep reads: enough for its largest count and Stage I's --n-demos (episode i is
-    demonstration-stream placement i, so its first --n-demos episodes are Stage I's demonstrations)."""
-    return joint_store(args, max(args.n_demos, max(args.sweep.counts)))
+def collect(args, scene: str, n: int, action_space: str, images: bool = False,
+            require: str = "align") -> pathlib.Path:
+    """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
+    name = f"{scene}{n}_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
+    # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
+    cfg = (CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images
+           else CollectConfig(require=require))
+    return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
+                                                             action_space=action_space, collect=cfg))
+
+
+def stage2_demos(args, scene: str) -> int:
+    return args.n_demos_desk if scene == "desk" else args.n_demos_ground
+
+
+def stage1_store(args, scene: str, action_space: str) -> pathlib.Path:
+    """Stage I's demonstrations in `action_space`. --quick: the ee_delta row learns from Stage II's
+    image store (its first --n-demos-<scene>), which saves CI a collection program of its own."""
+    if args.quick and action_space == "ee_delta":
+        return collect(args, scene, stage2_demos(args, scene), action_space, images=True)
+    require = args.rl_demo_require or RL_DEMO_REQUIRE.get(scene, "align")
+    return collect(args, scene, args.n_demos, action_space, require=require)
 
 
 def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:
@@ -78,20 +96,42 @@ def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> li
     return [json_path, out / f"{stem}.md", out / f"{stem}.png"]
 
 
+def steps_of(args, scene: str) -> int:
+    """Stage I's episode length on `scene` (its training, evaluation and the sweep's)."""
+    return args.episode_steps_desk if scene == "desk" else args.episode_steps_ground
+
+
 def sweep_stage(args) -> list[pathlib.Path]:
+    """The sample-efficiency curves of every Stage I scene (--rl-scenes) -> <out>/sweep/<scene>.*"""
+    written = []
+    for scene in args.rl_scenes:
+        written += sweep_scene(args, scene)
+    return written
+
+
+def sweep_scene(args, scene: str) -> list[pathlib.Path]:
     config = args.sweep
     t0, c0 = time.perf_counter(), time.process_time()
     n = max(config.counts)
-    env = make("desk", action_space="joint_delta", perturbation="paper", episode_steps=config.episode_steps)
-    episodes, demos = load_demos(env, desk_demos(args), n)
+    env = make(scene, action_space="joint_delta", perturbation="paper", episode_steps=steps_of(args, scene))
+    # Stage I's demonstrations and more: episode i is demonstration-stream placement i (among those
+    # reaching Stage I's stage), so the store's first --n-demos episodes are Stage I's.
+    require = args.rl_demo_require or RL_DEMO_REQUIRE.get(scene, "align")
+    store = collect(args, scene, max(args.n_demos, n), "joint_delta", require=require)
+    episodes, demos = load_demos(env, store, n)
     learners = sweep.run(env, episodes, config)
-    payload = {"scene": "desk", "demos": demos, "learners": learners, "machine": machine(),
+    payload = {"scene": scene, "demos": demos, "demo_require": require, "episode_steps": int(env.episode_steps),
+               "learners": learners, "machine": machine(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick},
                **provenance(config)}
-    title = (f"Fewest demonstrations reaching each threshold (desk; {config.seeds} seeds x {config.eval_rollouts} test "
-             f"placements per count, counts {config.counts[0]}..{config.counts[-1]}; [95% bootstrap interval])")
-    return write(args.out / "sweep", "desk", payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
+    offline = (f"; the DQN trains its offline phase only ({config.dqn.offline_updates} updates, no online "
+               f"interaction)" if "dqn" in config.learners else "")
+    title = (f"Fewest demonstrations reaching each threshold ({scene}; demonstrations reaching {require}; "
+             f"{config.seeds} seeds x {config.eval_rollouts} test placements per count, counts "
+             f"{config.counts[0]}..{config.counts[-1]}, {int(env.episode_steps)}-step episodes{offline}; "
+             f"[95% bootstrap interval])")
+    return write(args.out / "sweep", scene, payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
 
 
 STAGE1_DQN = "desk_dqn"  # Stage I's desk DQN run under --runs (experiments/benchmark.py stage1_runs)
@@ -99,8 +139,8 @@ STAGE1_DQN = "desk_dqn"  # Stage I's desk DQN run under --runs (experiments/benc
 
 def ablation_runs(args) -> dict[str, train_dqn.Args]:
     """Stage I's desk DQN run (its demonstrations and settings) with noise injection off and on, all else equal."""
-    base = train_dqn.Args(scene="desk", agent="dqn", demos=joint_store(args, args.n_demos), eval_rollouts=args.eval_rollouts,
-                          episode_steps=args.episode_steps_desk, resume=args.resume, tensorboard=False, dqn=args.ablation)
+    base = train_dqn.Args(scene="desk", agent="dqn", demos=stage1_store(args, "desk", "joint_delta"), eval_rollouts=args.eval_rollouts,
+                          episode_steps=steps_of(args, "desk"), resume=args.resume, tensorboard=False, dqn=args.ablation)
     return {f"desk_dqn_noise_{state}": dataclasses.replace(
         base, out=args.runs / f"dqn_noise_{state}",
         dqn=dataclasses.replace(args.ablation, noise=NoiseConfig(enabled=state == "on"))) for state in ("off", "on")}

@@ -50,7 +50,6 @@ class SweepConfig:
     seeds: int = 3  # training seeds per count
     eval_rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
     eval_seed: int = 0  # seed of the test placement stream
-    episode_steps: int = 150  # evaluation episode length (Stage I's)
     learners: tuple[str, ...] = LEARNERS
     # Stage I's MLP (5-sample single-pass smoothing of the lattice motion) at a sweep budget.
     bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
@@ -158,7 +157,7 @@ def evaluate_grid(env, policy, params, config: SweepConfig, timing: dict | None 
     flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(c * s, *a.shape[2:]), params)
     # At magnitude 1 (the training range), the setting robustness varies: one grid program for both.
     settings = (flat, np.ones(c * s, np.float32))
-    out = grid_outcomes(scaled_rollout(env, policy, config.episode_steps), settings, config.eval_rollouts,
+    out = grid_outcomes(scaled_rollout(env, policy, int(env.episode_steps)), settings, config.eval_rollouts,
                         seed=config.eval_seed, timing=timing)
     return {k: v.reshape(c, s, config.eval_rollouts) for k, v in out.items()}
 
@@ -212,7 +211,8 @@ def summarise(learner: str, outcomes: dict[str, np.ndarray], config: SweepConfig
 
 
 def run(env, episodes: Sequence, config: SweepConfig) -> dict:
-    """Every learner's curve on `env` (joint_delta, the scene of `episodes`), with wall and CPU times."""
+    """Every learner's curve on `env` (joint_delta, the scene of `episodes`; its episode length is the
+    evaluation's), with wall and CPU times."""
     out = {}
     for learner in config.learners:
         t0, c0 = time.perf_counter(), time.process_time()

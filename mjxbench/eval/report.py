@@ -307,7 +307,8 @@ BEGIN = "<!-- begin generated tables: python -m mjxbench.eval.report results/ (d
 END = "<!-- end generated tables -->"
 
 
-EXTRA_SECTIONS = (("Sample efficiency (desk)", "sweep/*.md"), ("Robustness", "robustness/robustness.md"),
+# Titles name their file's stem as {stem} (the sweep writes one file per scene).
+EXTRA_SECTIONS = (("Sample efficiency ({stem})", "sweep/*.md"), ("Robustness", "robustness/robustness.md"),
                   ("Stage III: best RL vs best VLA", "stage3/comparison.md"))
 
 
@@ -333,7 +334,8 @@ def directory_tables(root: str | os.PathLike) -> str:
     for title, pattern in EXTRA_SECTIONS:  # written by mjxbench/bench/stages.py, beside their JSON and figure
         for md in sorted(root.glob(pattern)):
             figure = md.with_suffix(".png").relative_to(root).as_posix()
-            parts += [f"## {title}", md.read_text(encoding="utf-8").strip(), f"![{title}]({figure})"]
+            named = title.format(stem=md.stem)
+            parts += [f"## {named}", md.read_text(encoding="utf-8").strip(), f"![{named}]({figure})"]
     sources = [f"- `{pathlib.Path(r.path).relative_to(root).as_posix()}`: git {r.data.get('git_rev', 'not recorded')}, "
                f"stream {json.dumps(r.data.get('stream'))}" for r in everything]
     parts += ["## Sources", "\n".join(sources) or "(none yet)"]
