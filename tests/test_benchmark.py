@@ -1,6 +1,7 @@
 """experiments/benchmark.py --stage all --quick end to end (one run shared by the module), and the
 sample-efficiency sweep's pieces on constructed data: the masked sampler, the minimum count."""
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -164,3 +165,25 @@ def test_minimum_count_is_the_first_count_reaching_the_threshold():
     never = sweep.minimum_count({s: np.zeros((4, 2, 20), bool) for s in ("pickup", "place")}, counts, n_boot=50)
     assert never["pickup_80"] == {"stage": "pickup", "threshold": 0.8, "count": None, "ci": [None, None],
                                   "reached_fraction": 0.0}
+
+
+def test_stage1_runs_trains_on_given_stores_of_the_named_scene(tmp_path):
+    # experiments/demo_sources.py's call: its own store, the scene's Stage I settings, no collection.
+    store = tmp_path / "expert100_align_matched"
+    args = benchmark.Args(agents=("mlp", "dqn"), runs=tmp_path / "runs")
+    runs = benchmark.stage1_runs(args, "ground", {"joint_delta": store})
+    assert set(runs) == {"mlp", "dqn"}
+    for _, run_args in runs.values():
+        assert run_args.scene == "ground" and run_args.demos == store
+        assert run_args.episode_steps == args.episode_steps_ground
+    with pytest.raises(ValueError, match="ee_delta"):
+        benchmark.stage1_runs(dataclasses.replace(args, agents=("mlp_ee",)), "desk", {"joint_delta": store})
+
+
+def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):
+    for table, name, scene in (("table1", "desk_dqn", "desk"), ("table1_ground", "ground_mlp", "ground"),
+                               ("table2", "ground_pi05", "ground")):
+        (tmp_path / table).mkdir(exist_ok=True)
+        (tmp_path / table / f"{name}.json").write_text(json.dumps({"scene": scene}))
+    rows = {(r["family"], r["name"]) for r in compare.load_rows(tmp_path)}
+    assert rows == {("RL", "desk_dqn"), ("RL", "ground_mlp"), ("VLA", "ground_pi05")}
