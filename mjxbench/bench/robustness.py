@@ -28,7 +28,7 @@ from mjxbench.policies import artifact
 @dataclasses.dataclass(frozen=True)
 class RobustnessConfig:
     magnitudes: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # x the training range
-    eval_rollouts: int = 20  # test placements per magnitude
+    eval_rollouts: int = 50  # test placements per magnitude (the paper's protocol: 50 per cell)
     seed: int = 0  # of the test placement stream
     perturbation: str = "paper"  # the range m = 1 means
 
