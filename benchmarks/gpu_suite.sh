@@ -1,19 +1,22 @@
 #!/usr/bin/env bash
 # The GPU rows of benchmarks/RESULTS.md in one lent-GPU call (issue 10, item 6; issue 12, item 7).
 #
-#   bash benchmarks/gpu_suite.sh [suite | paper|paper1|paper2 [benchmark.py flags]]
+#   bash benchmarks/gpu_suite.sh [suite | collect2 | table2 SCENE:VARIANT... | paper|paper1|paper2 [benchmark.py flags]]
 #
 # The device tool sends the session's checkout plus the ignored paths named in `carry`, so the
 # wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg: 64 MiB per call) go
 # into an ignored .gpu/whl/, this script (if the checkout lacks it) into .gpu/overlay/, and the
-# command on the device is (carry [".gpu/whl", ".gpu/overlay"]):
+# command on the device is (carry [".gpu/whl", ".gpu/overlay"]; the overlay only for a checkout without this script):
 #   cp -r .gpu/overlay/. . && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
 #     --target /tmp/site .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
 #     MPLBACKEND=Agg PYTHONUNBUFFERED=1; bash benchmarks/gpu_suite.sh suite
-# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: a following call on the
-# still-warm machine carries the copy benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/) and
-# unpacks it into /tmp/site (`tar -xzf .gpu/vla/minilm.tar.gz -C /tmp/site`) before `paper2`.
+# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: carry instead the 0.3 MiB
+# text pack benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/text_pack.npz) and export
+# MJXBENCH_TEXT_PACK=$PWD/.gpu/vla/text_pack.npz.
 #
+# table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground demonstrations, the
+# heads in that order (each collects its scene's store if missing; a head a call stopped resumes in
+# the next call on the warm machine). collect2: the stores only, then DQN throughput.
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
 # 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
 # (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
@@ -57,14 +60,23 @@ sysinfo() {
   tail -n 20 "$OUT/sysinfo.txt"
 }
 
-# The paper protocol's trainer runs and result JSONs; $OUT gets one archive (its file limit).
-paper() {
-  step "benchmark --stage $1" $((END - SECONDS - 20)) python3 experiments/benchmark.py --stage "$1" \
-    --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data" "${@:2}"
-  (cd "$RUNS" && find results bench \( -name '*.json' -o -name '*.png' -o -name '*.md' \) 2>/dev/null \
-    | grep -v -e /checkpoints/ -e /demos/ -e /tensorboard/ | tar -czf "$OUT/paper_stage$1.tar.gz" -T -) 2>>"$LOG"
+# Stage II on a GPU: the paper's demonstrations collected 50 at a time, and heads trained longer than
+# finetune_flow_head.py's CPU default (1000 steps at batch 32 is ~4 passes over 100 desk demos).
+STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse --resume)
+
+# The paper protocol's trainer runs and result JSONs; then archive() puts them, and the trained
+# policies' artifacts (inference parameters, a few MiB each, shipped from the CPU), into one file
+# under $OUT (its file limit).
+paper_run() {
+  step "benchmark --stage $*" $((END - SECONDS - 20)) python3 experiments/benchmark.py --stage "$@" \
+    --out "$RUNS/results" --runs "$RUNS/bench" --data "$RUNS/data"
+}
+archive() {
+  (cd "$RUNS" && find results bench \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -path '*/artifact/*' \) \
+    2>/dev/null | grep -v -e /checkpoints/ -e /demos/ -e /tensorboard/ | tar -czf "$OUT/paper_stage$1.tar.gz" -T -) 2>>"$LOG"
   log "archived $(tar -tzf "$OUT/paper_stage$1.tar.gz" | grep -c 'json$') JSON files"
 }
+paper() { paper_run "$@"; archive "$1"; }
 
 log "part=$part on $(hostname), OUT=$OUT"
 sysinfo
@@ -79,9 +91,19 @@ case $part in
       --out "$OUT/eval_gpu.json"
     step train_throughput 110 python3 benchmarks/train_throughput.py --num-envs 1024 4096 --out "$OUT/train_gpu.json"
     ;;
+  collect2)  # Stage II's image stores, then DQN throughput
+    paper_run 2 --variants --scenes desk ground "${STAGE2_GPU[@]}" "${@:2}"
+    step train_throughput 170 python3 benchmarks/train_throughput.py --num-envs 4096 8192 --out "$OUT/train_gpu.json"
+    ;;
+  table2)  # each argument one head as scene:variant (e.g. desk:pi0), in that order, while the call lasts
+    for job in "${@:2}"; do
+      paper_run 2 --scenes "${job%%:*}" --variants "${job##*:}" "${STAGE2_GPU[@]}"
+    done
+    archive 2
+    ;;
   paper) paper all "${@:2}" ;;
   paper1) paper 1 "${@:2}" ;;
   paper2) paper 2 "${@:2}" ;;
-  *) log "unknown part $part (suite, paper, paper1, paper2)"; exit 2 ;;
+  *) log "unknown part $part (suite, collect2, table2, paper, paper1, paper2)"; exit 2 ;;
 esac
 log "done"

@@ -70,7 +70,7 @@ def collect(args, scene: str, n: int, action_space: str, images: bool = False,
     """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
     name = f"{scene}{n}_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
     # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
-    cfg = (CollectConfig(batch_size=min(n, 10), max_steps=200, image_size=64) if images
+    cfg = (CollectConfig(batch_size=min(n, args.image_collect_batch), max_steps=200, image_size=64) if images
            else CollectConfig(require=require))
     return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
                                                              action_space=action_space, collect=cfg))
