@@ -21,11 +21,10 @@ import sys
 import time
 
 import mjxbench  # noqa: F401  (CPU XLA flags and the compilation cache before JAX starts)
+import tyro
 from jax._src import dispatch, monitoring
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-import benchmark  # noqa: E402
-import tyro  # noqa: E402
+from mjxbench.commands import benchmark
 
 EVENTS = {dispatch.JAXPR_TRACE_EVENT: "trace", dispatch.JAXPR_TO_MLIR_MODULE_EVENT: "lower",
           dispatch.BACKEND_COMPILE_EVENT: "compile"}
