@@ -3,16 +3,15 @@
 #
 #   bash benchmarks/gpu_suite.sh [suite | collect2 | table2 SCENE:VARIANT... | paper|paper1|paper2 [benchmark.py flags]]
 #
-# The device tool sends the session's checkout plus the ignored paths named in `carry`, so the
-# wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg: 64 MiB per call) go
-# into an ignored .gpu/whl/, this script (if the checkout lacks it) into .gpu/overlay/, and the
-# command on the device is (carry [".gpu/whl", ".gpu/overlay"]; the overlay only for a checkout without this script):
-#   cp -r .gpu/overlay/. . && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-#     --target /tmp/site .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
-#     MPLBACKEND=Agg PYTHONUNBUFFERED=1; bash benchmarks/gpu_suite.sh suite
-# Stage 2 (the VLA heads) also needs the text encoder, 91 MB as shipped: carry instead the 0.3 MiB
-# text pack benchmarks/gpu_pack_text_encoder.py writes (.gpu/vla/text_pack.npz) and export
-# MJXBENCH_TEXT_PACK=$PWD/.gpu/vla/text_pack.npz.
+# The device tool sends the session's checkout plus the ignored paths named in `carry` (64 MiB per
+# call: with the wheels, move the VLA checkpoints' params.npz out of the checkout meanwhile). The
+# wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg) go into an ignored
+# .gpu/whl/; the 91 MB text encoder travels as the 0.3 MiB text pack
+# benchmarks/gpu_pack_text_encoder.py writes. The command on the device, carry
+# [".gpu/whl", ".gpu/vla/text_pack.npz"] (a following call on the warm machine needs only the pack):
+#   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
+#     .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
+#     MJXBENCH_TEXT_PACK=$PWD/.gpu/vla/text_pack.npz MPLBACKEND=Agg PYTHONUNBUFFERED=1; bash benchmarks/gpu_suite.sh suite
 #
 # table2 desk:pi0 ground:pi05 ...: Table 2 at the paper's 100 desk / 200 ground demonstrations, the
 # heads in that order (each collects its scene's store if missing; a head a call stopped is trained
