@@ -25,7 +25,7 @@ import numpy as np
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.vla.train import TrainConfig, init_train_state, make_chunk, validation_subset
-from mjxbench.vla.variants import make_variant
+from mjxbench.vla.variants import make_variant, variant_horizons
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,13 +74,12 @@ def main(args: Args) -> list[dict]:
     print(f"jax {jax.__version__} on {dev.device_kind} x{jax.local_device_count()}, load {os.getloadavg()}")
     frames = synthetic_frames(args.frames, np.random.default_rng(0))
     rows = []
-    for name in args.variants:
-        for horizon in (1,) if name == "openvla" else args.horizons:
-            row = measure(name, horizon, args, frames)
-            rows.append(row)
-            print(f"{name} horizon {row['horizon']} batch {row['batch_size']}: {row['steps_per_s']:.2f} steps/s "
-                  f"(compile {row['compile_s']:.0f} s; load {row['load'][0]:.1f})")
-            write_result_json(args.out, {"rows": rows, **provenance(args)})
+    for name, horizon in variant_horizons(args.variants, args.horizons):
+        row = measure(name, horizon, args, frames)
+        rows.append(row)
+        print(f"{name} horizon {row['horizon']} batch {row['batch_size']}: {row['steps_per_s']:.2f} steps/s "
+              f"(compile {row['compile_s']:.0f} s; load {row['load'][0]:.1f})")
+        write_result_json(args.out, {"rows": rows, **provenance(args)})
     return rows
 
 

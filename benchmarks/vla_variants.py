@@ -32,7 +32,7 @@ from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.vla.backbone import get_backbone
 from mjxbench.vla.policy import make_vla_policy
-from mjxbench.vla.variants import VARIANT_NAMES, make_policy_params, make_variant
+from mjxbench.vla.variants import VARIANT_NAMES, make_policy_params, make_variant, variant_horizons
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,13 +99,12 @@ def main(args: Args) -> list[dict]:
     print("|---|---|---|---|---|---|---|")
     rng = np.random.default_rng(0)
     rows = []
-    for name in args.variants:
-        for horizon in (1,) if name == "openvla" else args.horizons:
-            row = measure(name, horizon, args, rng)
-            rows.append(row)
-            print(f"| {name} | {row['horizon']} | {row['head_params'] / 1e6:.2f}M | {row['backbone_params'] / 1e6:.2f}M "
-                  f"| {row['head_chunk_ms']:.1f} | {row['replan_step_ms']:.1f} | {row['execute_step_ms']:.2f} |")
-            write_result_json(args.out, {"rows": rows, "load": os.getloadavg(), **provenance(args)})
+    for name, horizon in variant_horizons(args.variants, args.horizons):
+        row = measure(name, horizon, args, rng)
+        rows.append(row)
+        print(f"| {name} | {row['horizon']} | {row['head_params'] / 1e6:.2f}M | {row['backbone_params'] / 1e6:.2f}M "
+              f"| {row['head_chunk_ms']:.1f} | {row['replan_step_ms']:.1f} | {row['execute_step_ms']:.2f} |")
+        write_result_json(args.out, {"rows": rows, "load": os.getloadavg(), **provenance(args)})
     return rows
 
 

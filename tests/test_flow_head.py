@@ -34,6 +34,7 @@ from mjxbench.vla.variants import (
     make_policy_params,
     make_variant,
     tokens_to_action,
+    variant_horizons,
 )
 
 TINY = dict(
@@ -217,6 +218,10 @@ def test_make_variant_names_and_overrides():
     assert "wrist_image" not in make_variant("openvla").config.feature_dims
     assert make_variant("pi05").config.num_phases == 5
     assert make_variant("openvla", num_bins=64).num_bins == 64
+    # Every setting a sweep asks for must build: openvla's fixed horizon is not swept.
+    settings = variant_horizons(VARIANT_NAMES, (10, 50))
+    assert settings == [("pi0", 10), ("pi0", 50), ("pi05", 10), ("pi05", 50), ("openvla", 1)]
+    assert all(make_variant(name, horizon=horizon).config.horizon == horizon for name, horizon in settings)
 
 
 @pytest.mark.parametrize("name", ["pi0", "pi05", "openvla"])

@@ -173,6 +173,11 @@ _FIXED: dict[str, dict[str, Any]] = {
 VARIANT_NAMES = tuple(_DEFAULTS)
 
 
+def variant_horizons(names: tuple[str, ...], horizons: tuple[int, ...]) -> list[tuple[str, int]]:
+    """The (variant, chunk length) settings a sweep measures: openvla's horizon is fixed at 1."""
+    return [(name, horizon) for name in names
+            for horizon in ((_FIXED[name]["horizon"],) if "horizon" in _FIXED[name] else horizons)]
+
 def make_variant(name: str, **overrides) -> Variant:
     """Builds a variant; overrides are ``FlowHeadConfig`` fields (and ``num_bins`` for openvla)."""
     if name not in _DEFAULTS:
