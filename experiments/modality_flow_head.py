@@ -24,7 +24,7 @@ from typing import Literal
 import tyro
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
-from mjxbench.bench.modality import arm_row, write_comparison
+from mjxbench.bench.modality import ComparisonArgs, arm_row, write_comparison
 from mjxbench.commands import finetune_flow_head as ft
 from mjxbench.learn.loop import run_cli
 from mjxbench.vla import data as vdata
@@ -33,17 +33,12 @@ from mjxbench.vla.train import TrainConfig
 ARMS = {"default": False, "wrist_force": True}
 
 
-@dataclasses.dataclass(frozen=True)
-class Args:
-    scene: str = "desk"
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args(ComparisonArgs):
     variant: Literal["pi0", "pi05", "openvla"] = "pi0"
     demos: pathlib.Path | None = None  # an image store; None: collect --n-demos into <out>/<scene><n>
     n_demos: int = 30
-    demo_seed: int = 0
-    out: pathlib.Path = pathlib.Path("runs/modality")
     result: pathlib.Path = pathlib.Path("results/modality/desk_pi0_force.json")
-    eval_rollouts: int = 50
-    eval_seed: int = 0
     eval_max_steps: int | None = None  # None: twice the longest demonstration (finetune_flow_head's rule)
     train: TrainConfig = TrainConfig()
     data: vdata.DataConfig = vdata.DataConfig()
@@ -70,9 +65,7 @@ def main(args: Args) -> dict:
     demos = demo_store(args)
     rows = [arm_row(arm, vdata.state_dim(force), ft.main(arm_args(args, demos, force, arm)))
             for arm, force in ARMS.items()]
-    meta = {"learner": f"{args.variant} flow head", "scene": args.scene, "variant": args.variant,
-            "n_demos": args.n_demos, "eval": {"n_rollouts": args.eval_rollouts, "seed": args.eval_seed},
-            "demos": str(demos)}
+    meta = args.meta(f"{args.variant} flow head", args.n_demos, demos, variant=args.variant)
     return write_comparison(rows, meta, args.result, args, time.perf_counter() - t0)
 
 

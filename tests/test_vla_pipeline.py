@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
+from mjxbench.learn import image_input
 from mjxbench.learn.state import CheckpointError
 from mjxbench.commands import finetune_flow_head
 from mjxbench.demos.collect import CollectConfig, Collector
@@ -240,7 +241,7 @@ def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):
     config = mlp_bc.artifact_config(problem, bc.hidden, "ee_delta", image=image)
     assert "agent_image" not in mlp_bc.artifact_config(problem, bc.hidden, "ee_delta")  # default: as before
     params = problem.params(problem.fitter.init(jax.random.PRNGKey(0)))
-    vision_env = mlp_bc.image_env(config, env)
+    vision_env = image_input.image_env(config, env)
     assert vision_env.cameras == ("agent",)
     # The evaluator's fixed placement resets with a perturbation magnitude (0): passed through.
     assert jax.eval_shape(vision_env.reset, jax.random.PRNGKey(0), 0.0).obs["images/agent"].shape == (SIZE, SIZE, 3)
@@ -292,3 +293,54 @@ def test_default_run_chunks_and_head_flags():
     assert fh.build_variant(fh.Args(head=fh.Head(horizon=50)))[0].config.horizon == 50
     with pytest.raises(ValueError, match=r"--head.* \{'width': 64\} conflicts with --from"):
         fh.build_variant(fh.Args(from_=Path("/nonexistent"), head=fh.Head(width=64)))
+
+
+def test_dqn_with_agent_image_features(store, episodes, tmp_path):
+    """DQNConfig.agent_image: the Q-network's input gains the backbone's agent-view features (cached for
+    the demonstrations, rendered for the online envs); the artifact records it and round-trips."""
+    from mjxbench.agents import dqn
+    from mjxbench.commands import train_dqn
+    from mjxbench.learn.demos import demo_steps
+    from mjxbench.learn.features import feature_size
+
+    jenv = make("desk", action_space="joint_delta", perturbation="paper", episode_steps=20)
+    f = feature_size(jenv.n_joints)
+    images = np.split(vdata.cached_features(store, [0, 1])["agent"], [store.lengths[0]])
+    plain, seen = demo_steps(episodes), demo_steps(episodes, images=images)
+    # The reward reads the panel pose by its columns, not as the vector's last ones.
+    np.testing.assert_array_equal(dqn.demo_distance(jenv, seen), dqn.demo_distance(jenv, plain))
+    config = dqn.DQNConfig(alphas=(1.0,), offline_updates=0, online_iterations=2, steps_per_chunk=2, num_envs=2,
+                           batch_size=8, buffer_size=16, hidden=(16,), agent_image=True)
+    image = {"backbone": "efficientnet_lite0", "image_size": SIZE}
+    with pytest.raises(ValueError, match=rf"online envs' observation vectors are \({f},\)"):
+        dqn.make_trainer(jenv, config, seen, seen)  # online envs without the agent view
+    vision_env = image_input.image_env(image_input.config_entry(image), jenv)
+    trainer = dqn.make_trainer(vision_env, config, seen, seen, features=image_input.bound_reader(image))
+    assert trainer.encoder.size == f + 1280 and trainer.demo["inputs"].shape == (len(seen.obs), 1, f + 1280)
+    state = trainer.init(jax.random.PRNGKey(0), 1.0)
+    state, metrics = jax.jit(trainer.online)(state, trainer.demo, trainer.val)
+    stored = state.buffer.experience["inputs"].reshape(-1, f + 1280)[: config.num_envs * config.steps_per_chunk]
+    assert np.all(np.isfinite(stored)) and np.ptp(stored[:, f:], axis=0).max() > 0  # the rendered views' features
+    assert np.isfinite(float(metrics["train_td"]))
+
+    cfg = dqn.artifact_config(trainer, config, image)
+    assert cfg["agent_image"] == image and cfg["features"] == f + 1280
+    assert "agent_image" not in dqn.artifact_config(trainer, config)  # default: as before
+    path = artifact.save(tmp_path / "dqn", family="dqn", params=trainer.params(state), config=cfg, env=vision_env)
+    assert artifact.read_spec(path).config["agent_image"] == image
+    with pytest.raises(artifact.ArtifactError, match=r"obs\['images/agent'\].*env absent"):
+        artifact.load(path, jenv)
+    policy, loaded = artifact.load(path, artifact.env_for(path, jenv))
+    for a, b in zip(jax.tree_util.tree_leaves(loaded["agent"]), jax.tree_util.tree_leaves(trainer.params(state)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    obs = jax.jit(vision_env.reset)(jax.random.PRNGKey(0)).obs
+    action = jax.jit(lambda o: policy.apply(loaded, o, policy.init(loaded, o, jax.random.PRNGKey(1)), jax.random.PRNGKey(1))[0])(obs)
+    assert 0 <= int(action) < jenv.num_actions
+    read = jax.jit(image_input.reader(image))
+    x, x_flipped = read(loaded, obs)[1], read(loaded, {**obs, "images/agent": obs["images/agent"][::-1]})[1]
+    np.testing.assert_array_equal(x[:f], x_flipped[:f])  # same state, another picture: only the image part moves
+    assert not np.allclose(x[f:], x_flipped[f:])
+    with pytest.raises(ValueError, match="--demos STORE"):
+        train_dqn.Args(dqn=dqn.DQNConfig(agent_image=True))
+    with pytest.raises(ValueError, match="--agent dqn"):
+        train_dqn.Args(agent="hrl", demos=store.path, dqn=dqn.DQNConfig(agent_image=True))

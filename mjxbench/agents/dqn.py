@@ -27,6 +27,11 @@ Several Q-networks can share one trainer (`Encoder.heads`): each transition name
 that acts on it, each head has its own parameters, loss and optimizer state, and a transition
 whose next state belongs to another head bootstraps from that head (the hierarchical agent's
 pickup -> installation hand-over). The plain DQN has one head.
+
+With `DQNConfig.agent_image` the Q-network's input also holds the frozen backbone's pooled
+features of the agent-view image, as the MLP's `BCConfig.agent_image` (`mjxbench.learn.image_input`):
+the demonstrations' from the store's feature cache, the online envs' and the test envs' from their
+rendered agent view (issue 12, modality matching).
 """
 
 from __future__ import annotations
@@ -42,8 +47,9 @@ import numpy as np
 import optax
 
 from mjxbench.agents.networks import QNetwork
+from mjxbench.learn import image_input
 from mjxbench.learn.demos import DemoSteps
-from mjxbench.learn.features import obs_features
+from mjxbench.learn.features import obs_features, object_pose
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.envs import controllers as ctl
 from mjxbench.envs.placements import training_keys
@@ -95,6 +101,8 @@ class DQNConfig:
     eps_decay: int = 200  # online iterations of linear epsilon decay
     val_fraction: float = 0.2
     noise: NoiseConfig = NoiseConfig()
+    # Append the frozen backbone's agent-view features to the Q-network's input (needs demos with images).
+    agent_image: bool = False
 
     def __post_init__(self):
         if not self.alphas or any(not a > 0 for a in self.alphas):
@@ -137,7 +145,7 @@ def demo_distance(env, steps: DemoSteps) -> np.ndarray:
     The episodes record whether the panel is held and where the target is after each step, so
     this holds for perturbed targets too; `test_agents` checks it against the env's D.
     """
-    obj = steps.next_obs[:, -7:]  # the panel pose, last in the feature vector
+    obj = object_pose(steps.next_obs, steps.q.shape[1])
     distance = success.shaped_distance(steps.next_ee[:, :3], obj[:, :3], obj[:, 3:], steps.target[:, :3],
                                        steps.attached > 0.5, env.task.piece.size)
     return np.asarray(distance, np.float32)
@@ -170,14 +178,17 @@ def q_values(net: QNetwork, params, inputs):
     return jax.vmap(net.apply)(params, inputs)
 
 
-def q_policy(env, net: QNetwork, encoder: Encoder) -> Policy:
-    """Epsilon-greedy Policy over joint_delta actions (params: QParams)."""
+def q_policy(env, net: QNetwork, encoder: Encoder, image: dict | None = None) -> Policy:
+    """Epsilon-greedy Policy over joint_delta actions (params: QParams; with ``image``, the agent-view
+    features' config, {"agent": QParams, "backbone": its variables}: `mjxbench.learn.image_input.reader`)."""
     if env.action_space != ctl.JOINT_DELTA:
         raise ValueError(f"Q-agents act in the discrete joint_delta space; build the env with "
                          f"make(scene, action_space='joint_delta') (got {env.action_space!r})")
+    read = image_input.reader(image)
 
-    def act(params: QParams, obs, key):
-        head, inputs = encoder.encode(params.consts, obs_features(obs))
+    def act(params, obs, key):
+        params, features = read(params, obs)
+        head, inputs = encoder.encode(params.consts, features)
         greedy = jnp.argmax(q_values(net, params.net, inputs)[head]).astype(jnp.int32)
         k_explore, k_action = jax.random.split(key)
         random = jax.random.randint(k_action, (), 0, net.num_actions, jnp.int32)
@@ -242,10 +253,19 @@ def transitions(env, encoder: Encoder, consts, steps: DemoSteps, heads: tuple[np
 
 
 def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encoder: Encoder | None = None,
-                 consts=None, heads: Callable[[DemoSteps], tuple[np.ndarray, np.ndarray]] | None = None) -> Trainer:
-    """A DQN (default: one head over standardised features) on `env` (joint_delta) and demonstrations."""
+                 consts=None, heads: Callable[[DemoSteps], tuple[np.ndarray, np.ndarray]] | None = None,
+                 features: Callable[[dict], jax.Array] = obs_features) -> Trainer:
+    """A DQN (default: one head over standardised features) on `env` (joint_delta) and demonstrations.
+
+    `features(obs)` is the online envs' observation vector, as the demonstrations' rows hold it
+    (with image features: `image_input.bound_reader`, and `env` rendering the agent view)."""
     if env.action_space != ctl.JOINT_DELTA:
         raise ValueError(f"DQN acts in joint_delta; build the env with action_space='joint_delta' (got {env.action_space!r})")
+    if config.online_iterations:
+        online_size = jax.eval_shape(features, jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs).shape
+        if online_size != train.obs.shape[1:]:
+            raise ValueError(f"the online envs' observation vectors are {online_size} but the demonstrations' rows "
+                             f"{train.obs.shape[1:]}: pass the `features` (and env) that built the demonstrations' rows")
     if encoder is None:
         consts = Normalizer.fit(train.obs)
         encoder = flat_encoder(train.obs.shape[1])
@@ -373,7 +393,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         ended = state.env.done > 0
         current = jax.tree_util.tree_map(
             lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)
-        feats = jax.vmap(obs_features)(current.obs)
+        feats = jax.vmap(features)(current.obs)
         if noise.enabled:
             feats = feats + noise.obs_std * obs_std * jax.random.normal(k_obs, feats.shape)
         head, inputs = jax.vmap(lambda f: encoder.encode(consts, f))(feats)
@@ -386,7 +406,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
             slip = jax.random.uniform(k_act, (n_env,)) < noise.action_prob
             executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
         nxt = step_envs(current, executed)
-        next_feats = jax.vmap(obs_features)(nxt.obs)
+        next_feats = jax.vmap(features)(nxt.obs)
         next_head, next_inputs = jax.vmap(lambda f: encoder.encode(consts, f))(next_feats)
         items = {"inputs": inputs, "next_inputs": next_inputs, "action": action, "distance": nxt.metrics["distance"],
                  "head": head, "next_head": next_head, "demo": jnp.zeros(n_env, bool)}
@@ -469,11 +489,12 @@ def select_alpha(config: DQNConfig, final_val_accuracy, n_seeds: int) -> dict:
 
 
 # -- the artifact family ---------------------------------------------------------------------------
-def artifact_config(trainer: Trainer, config: DQNConfig) -> dict:
-    """What the dqn / hrl families need to rebuild `trainer`'s Q-network (hrl adds its subgoal net)."""
+def artifact_config(trainer: Trainer, config: DQNConfig, image: dict | None = None) -> dict:
+    """What the dqn / hrl families need to rebuild `trainer`'s Q-network (hrl adds its subgoal net);
+    ``image`` as `q_policy` takes it (absent from the config of an agent without image features)."""
     features = getattr(trainer.consts, "obs_norm", trainer.consts).center.shape[0]
     return {"hidden": list(config.hidden), "dueling": bool(config.dueling), "num_actions": int(trainer.net.num_actions),
-            "features": int(features)}
+            "features": int(features), **image_input.config_entry(image)}
 
 
 def q_network(config, env) -> QNetwork:
@@ -498,7 +519,9 @@ def normalizer_like(size: int) -> Normalizer:
 
 def _build_artifact(config, env):
     net, encoder = q_network(config, env), flat_encoder(int(config["features"]))
-    return q_policy(env, net, encoder), q_params_like(net, encoder, normalizer_like(config["features"]))
+    return (q_policy(env, net, encoder, config.get(image_input.KEY)),
+            q_params_like(net, encoder, normalizer_like(config["features"])))
 
 
-register_family(Family("dqn", ctl.JOINT_DELTA, _build_artifact, trainer="experiments/train_dqn.py"))
+register_family(Family("dqn", ctl.JOINT_DELTA, _build_artifact, trainer="experiments/train_dqn.py",
+                       deploy=image_input.deploy, wrap_env=image_input.image_env))

@@ -25,8 +25,8 @@ Executing the predicted joint motion, in either action space:
 With `BCConfig.agent_image` the observation vector also holds the frozen backbone's pooled
 features of the agent-view image (`mjxbench.vla.backbone`, the VLA heads' encoder), cached from a
 demonstration store with images and computed from the rendered view at test time: the VLA heads'
-modality given to the MLP (issue 12, modality matching). Its artifact records the backbone and
-image size; the backbone's weights are loaded by name (`deploy`), not stored.
+modality given to the MLP (issue 12, modality matching; `mjxbench.learn.image_input`, shared with
+the DQN's `DQNConfig.agent_image`).
 
 The supervised fitter (`make_fit`) is shared with the hierarchical agent's subgoal network.
 """
@@ -43,8 +43,8 @@ import numpy as np
 import optax
 
 from mjxbench.agents.networks import MLP
+from mjxbench.learn import image_input
 from mjxbench.learn.demos import DemoSteps
-from mjxbench.learn.features import obs_features
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.envs import controllers as ctl
@@ -256,21 +256,18 @@ def bc_policy(env, model: MLP, deadband: float = 0.5, image: dict | None = None)
     """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space.
 
     ``image`` ({"backbone": name, "image_size": S}): the MLP also reads the backbone's features of
-    ``obs["images/agent"]``; params are then {"bc": BCParams, "backbone": its variables}.
+    ``obs["images/agent"]``; params are then {"agent": BCParams, "backbone": its variables}
+    (`mjxbench.learn.image_input.reader`).
     """
     if env.action_space not in ctl.ACTION_SPACES:
         raise ValueError(f"the MLP policy acts in one of {ctl.ACTION_SPACES}, got action_space={env.action_space!r}")
     if not 0 < deadband <= 1:
         raise ValueError(f"deadband={deadband} must be in (0, 1] (a fraction of the lattice step)")
     n = env.n_joints
-    backbone = None if image is None else _backbone(image["backbone"])
+    read = image_input.reader(image)
 
     def predict(params, obs):
-        if backbone is None:
-            bc, x = params, obs_features(obs)
-        else:
-            bc = params["bc"]
-            x = obs_features(obs, backbone.features(params["backbone"], obs["images/agent"][None])[0])
+        bc, x = read(params, obs)
         out = model.apply(bc.net, bc.obs_norm.normalize(x))
         return bc.dq_norm.unnormalize(out[:n]), out[n] > 0
 
@@ -315,29 +312,7 @@ def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`;
     ``image`` as `bc_policy` takes it (absent from the config of an agent without image features)."""
     return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
-            "action_space": action_space, "deadband": float(deadband), **({"agent_image": dict(image)} if image else {})}
-
-
-def _backbone(name: str):
-    from mjxbench.vla.backbone import get_backbone  # the frozen encoder: only agents with image features load it
-
-    return get_backbone(name)
-
-
-def image_env(config, env):
-    """``env`` with the agent view the artifact's MLP reads rendered every step (no wrist camera)."""
-    image = config.get("agent_image")
-    if image is None:
-        return env
-    from mjxbench.vla.policy import VisionEnv
-
-    return env if isinstance(env, VisionEnv) else VisionEnv(env, int(image["image_size"]), cameras=("agent",))
-
-
-def deploy(params: BCParams, config, env):
-    """The params `bc_policy` takes: the stored BCParams, with the backbone's variables beside them."""
-    image = config.get("agent_image")
-    return params if image is None else {"bc": params, "backbone": _backbone(image["backbone"]).variables()}
+            "action_space": action_space, "deadband": float(deadband), **image_input.config_entry(image)}
 
 
 def _build_artifact(config, env):
@@ -346,8 +321,8 @@ def _build_artifact(config, env):
     vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
     like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
                     Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
-    return bc_policy(env, model, float(config.get("deadband", 0.5)), config.get("agent_image")), like
+    return bc_policy(env, model, float(config.get("deadband", 0.5)), config.get(image_input.KEY)), like
 
 
 register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py",
-                       deploy=deploy, wrap_env=image_env))
+                       deploy=image_input.deploy, wrap_env=image_input.image_env))

@@ -2,12 +2,14 @@
 
 Each arm is a full training run of the learner's own command on the same demonstrations, budget
 and seed, evaluated on the same test placements; only the input option differs (the flow head's
-``DataConfig.wrist_force``, the MLP's ``BCConfig.agent_image``). ``write_comparison`` keeps every
+``DataConfig.wrist_force``, the MLP's ``BCConfig.agent_image``, the DQN's ``DQNConfig.agent_image``).
+``ComparisonArgs`` are the settings every comparison's arms share; ``write_comparison`` keeps every
 arm's Table 2 quantities and writes the JSON (with provenance) and its markdown table.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import sys
 from collections.abc import Mapping, Sequence
@@ -18,7 +20,23 @@ from mjxbench.provenance import provenance, write_result_json
 
 KEPT = ("pickup", "place", "align", "episode_length", "peak_force", "n_rollouts", "seed", "final_train_loss",
         "final_val_loss", "train_seconds", "train_steps_per_second", "eval_seconds", "chunk_latency", "artifact",
-        "checkpoint", "wall_seconds")
+        "checkpoint", "wall_seconds", "alpha", "random_policy")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ComparisonArgs:
+    """What both arms of a comparison share (each script adds its learner's settings)."""
+
+    scene: str = "desk"
+    demo_seed: int = 0
+    out: pathlib.Path = pathlib.Path("runs/modality")
+    eval_rollouts: int = 50  # test placements per arm
+    eval_seed: int = 0
+
+    def meta(self, learner: str, n_demos: int, demos, **extra) -> dict:
+        """``write_comparison``'s meta for these settings."""
+        return {"learner": learner, "scene": self.scene, "n_demos": n_demos,
+                "eval": {"n_rollouts": self.eval_rollouts, "seed": self.eval_seed}, "demos": str(demos), **extra}
 
 
 def arm_row(inputs: str, obs_dim: int, result: Mapping[str, Any]) -> dict:

@@ -20,6 +20,7 @@ from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, run_ke
 from mjxbench.agents.hrl import HRLConfig, make_hrl
 from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
+from mjxbench.learn import image_input
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
 from mjxbench.learn.loop import run_resumable
@@ -58,10 +59,15 @@ class Args:
     tensorboard: bool = True  # write <out>/tensorboard event files (losses, online success, throughput, evaluation)
     dqn: DQNConfig = DQNConfig(offline_updates=2000, online_iterations=200, steps_per_chunk=100)
     hrl: HRLConfig = HRLConfig()  # the subgoal network (used with --agent hrl)
+    backbone: str = "efficientnet_lite0"  # --dqn.agent-image: the frozen encoder of the agent view (the VLA heads')
 
     def __post_init__(self):
         if self.fixed_rollouts < 1:
             raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
+        if self.dqn.agent_image and self.agent != "dqn":
+            raise ValueError(f"--dqn.agent-image is an input of the plain DQN's Q-network; drop it or pass --agent dqn "
+                             f"(got --agent {self.agent})")
+        image_input.check_store(self.dqn.agent_image, self.demos, "--dqn.agent-image")
 
 
 def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
@@ -88,7 +94,11 @@ def main(args: Args) -> dict:
     if demo_info["action_space"] != "joint_delta":
         print(f"warning: {args.demos} was collected in {demo_info['action_space']!r}; its joint_delta labels are "
               "quantised from the recorded motion, not the actions that produced it", file=sys.stderr)
-    steps = demo_steps(episodes)
+    images, image = (image_input.demo_features(args.demos, demo_info["count"], args.backbone) if args.dqn.agent_image
+                     else (None, None))
+    steps = demo_steps(episodes, images=images)
+    # With image features the online and the test envs render the agent view the Q-network reads.
+    env = image_input.image_env(image_input.config_entry(image), env)
     train, val = steps.split(args.dqn.val_fraction, args.demo_seed)
     print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.action)} training / "
           f"{len(val.action)} validation steps")
@@ -100,8 +110,8 @@ def main(args: Args) -> dict:
         print(f"subgoal network: phase accuracy {hrl_curves['val_phase_accuracy'][-1]:.3f}, subgoal position error "
               f"{hrl_curves['val_subgoal_pos_error'][-1]:.4f} m (validation)")
     else:
-        trainer = make_trainer(env, args.dqn, train, val)
-        artifact_cfg = artifact_config(trainer, args.dqn)
+        trainer = make_trainer(env, args.dqn, train, val, features=image_input.bound_reader(image))
+        artifact_cfg = artifact_config(trainer, args.dqn, image)
 
     seeds = list(range(args.seeds))
     keys, alphas = run_keys(args.dqn, seeds)
@@ -151,9 +161,10 @@ def main(args: Args) -> dict:
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
     evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
                                                   fixed_rollouts=args.fixed_rollouts))
-    result = evaluate_pooled(evaluator, per_run)
+    result = evaluate_pooled(evaluator, [image_input.deploy(p, artifact_cfg) for p in per_run])
     fixed = result.pop("fixed")
-    random_result = evaluator.evaluate(trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0))
+    random_params = trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0)
+    random_result = evaluator.evaluate(image_input.deploy(random_params, artifact_cfg))
     log.rates(len(history), result)
     log.rates(len(history), fixed, "eval_fixed")
     log.close()

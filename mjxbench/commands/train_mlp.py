@@ -14,7 +14,8 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from mjxbench.agents.mlp_bc import BCConfig, artifact_config, deploy, image_env, make_bc, overfit_signal, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, artifact_config, make_bc, overfit_signal, seed_keys
+from mjxbench.learn import image_input
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
 from mjxbench.learn.loop import run_resumable
@@ -52,25 +53,7 @@ class Args:
     def __post_init__(self):
         if self.fixed_rollouts < 1:
             raise ValueError(f"fixed_rollouts={self.fixed_rollouts} must be >= 1 (Table 1's fixed-placement column)")
-        if self.bc.agent_image and self.demos is None:
-            raise ValueError("--bc.agent-image reads the agent-view images of the demonstrations: pass --demos STORE "
-                             "collected with images (experiments/collect_demos.py ... --collect.image-size 64)")
-
-
-def agent_image_features(args: Args, n_demos: int) -> tuple[list[np.ndarray] | None, dict | None]:
-    """(per-episode cached agent-view features, the policy's image config), or (None, None) without
-    --bc.agent-image. The features come from the store's cache (`mjxbench.vla.data`), as the VLA heads'."""
-    if not args.bc.agent_image:
-        return None, None
-    from mjxbench.demos.dataset import Dataset
-    from mjxbench.vla import data as vdata
-
-    ds = Dataset(args.demos)
-    n = len(ds) if n_demos is None else n_demos
-    feats = vdata.cached_features(ds, range(n), vdata.DataConfig(backbone=args.backbone))["agent"]
-    per_episode = np.split(feats, np.cumsum(ds.lengths[:n])[:-1])
-    size = int(ds.load(0, ["images/agent"])["images/agent"].shape[1])
-    return per_episode, {"backbone": args.backbone, "image_size": size}
+        image_input.check_store(self.bc.agent_image, self.demos, "--bc.agent-image")
 
 
 def main(args: Args) -> dict:
@@ -79,7 +62,8 @@ def main(args: Args) -> dict:
                     episode_steps=args.episode_steps)
     n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
     episodes, demo_info = load_demos(demo_env, args.demos, n_demos, args.demo_seed)
-    images, image = agent_image_features(args, demo_info["count"])
+    images, image = (image_input.demo_features(args.demos, demo_info["count"], args.backbone) if args.bc.agent_image
+                     else (None, None))
     steps = demo_steps(episodes, args.bc.smoothing, images)
     train, val = steps.split(args.bc.val_fraction, args.demo_seed)
     print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.dq)} training / "
@@ -119,12 +103,12 @@ def main(args: Args) -> dict:
                       title=f"MLP on {args.scene} ({args.seeds} seed(s))")
 
     per_seed = [problem.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in range(args.seeds)]
-    env = image_env(artifact_cfg, make(args.scene, action_space=action_space, perturbation=args.perturbation,
+    env = image_input.image_env(artifact_cfg, make(args.scene, action_space=action_space, perturbation=args.perturbation,
                                        episode_steps=args.episode_steps))
     policy, _ = artifact.build("mlp", artifact_cfg, env)
     evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
                                                   fixed_rollouts=args.fixed_rollouts))
-    result = evaluate_pooled(evaluator, [deploy(p, artifact_cfg, env) for p in per_seed])
+    result = evaluate_pooled(evaluator, [image_input.deploy(p, artifact_cfg) for p in per_seed])
     fixed = result.pop("fixed")
     policy_path = artifact.save(args.out / artifact.ARTIFACT_DIR, family="mlp", params=per_seed[0],
                                 config=artifact_cfg, env=env, seed=0,

@@ -22,6 +22,12 @@ def feature_size(n_joints: int) -> int:
     return 6 + 2 * n_joints + 1 + 7
 
 
+def object_pose(features, n_joints: int):
+    """(..., 7) the panel pose columns of observation vectors (with or without image features after them)."""
+    end = feature_size(n_joints)
+    return features[..., end - 7:end]
+
+
 def obs_features(obs: dict, image: jax.Array | None = None) -> jax.Array:
     """(F,) observation vector of one env observation dict (env.reset/step `.obs`); ``image``: pooled
     backbone features of its agent view (D,), appended last (an agent trained with image features)."""
