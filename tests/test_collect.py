@@ -47,6 +47,36 @@ def test_expert_label_is_its_noiseless_intention(env, episodes):
     assert ex.intended_action(None, executed) is executed  # other policies: the executed action
 
 
+def test_carry_noise_perturbs_the_transport_only(env, episodes):
+    """Carry noise widens the executed actions' noise while the piece is carried far from the
+    target, never the label, and is off within quiet_radius, where the expert must meet its
+    pre-place tolerances (with it on there, 0 of 256 ground collection attempts aligned)."""
+    cfg = ex.ExpertConfig(action_noise=0.05, carry_noise=0.3)
+    expert = ex.make_expert(env, cfg)
+    apply = jax.jit(jax.vmap(expert.apply, in_axes=(None, None, None, 0)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    ep = episodes[0]
+    for t, std in ((int(np.argmax(ep["stage/pickup"])) + 5, np.hypot(0.05, 0.3)), (ep.length - 2, 0.05)):
+        obs = _obs(ep, t)
+        far = np.linalg.norm(obs["object"][:3] - obs["target"][:3]) > cfg.quiet_radius
+        assert far == (std > 0.05), "the chosen frames must lie on either side of quiet_radius"
+        carry = expert.init(None, obs, jax.random.PRNGKey(0))._replace(phase=np.int32(ex.PREPLACE))
+        executed, after = apply(None, obs, carry, keys)
+        noise = np.asarray(executed - after.label)[:, :6]
+        unclipped = np.abs(np.asarray(after.label)[0, :6]) < 0.3  # the executed action is clipped to [-1, 1]
+        assert unclipped.any()
+        np.testing.assert_allclose(noise[:, unclipped].std(0), std, rtol=0.25)
+        np.testing.assert_allclose(np.asarray(after.label), np.broadcast_to(after.label[0], after.label.shape))
+
+
+def test_store_config_names_carry_noise_only_when_used(env):
+    """A store collected without carry noise records the expert as before it existed (resumable)."""
+    quiet = collect_demos.demo_source(collect_demos.Args(), env)[2]["expert"]
+    assert "carry_noise" not in quiet and "quiet_radius" not in quiet
+    noisy = collect_demos.Args(expert=ex.ExpertConfig(action_noise=0.05, carry_noise=0.3))
+    assert collect_demos.demo_source(noisy, env)[2]["expert"]["carry_noise"] == 0.3
+
+
 def test_episodes_record_labels_not_executed_actions(env, episodes):
     """Replaying the noisy expert through a stored episode's observations (same keys as the
     collection) reproduces its executed actions; the store holds the labels, which differ."""

@@ -73,7 +73,8 @@ def collect(args, scene: str, n: int, action_space: str, images: bool = False,
     cfg = (CollectConfig(batch_size=min(n, args.image_collect_batch), max_steps=200, image_size=64) if images
            else CollectConfig(require=require))
     return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
-                                                             action_space=action_space, collect=cfg))
+                                                             action_space=action_space, collect=cfg,
+                                                             expert=args.demo_expert))
 
 
 def stage2_demos(args, scene: str) -> int:

@@ -16,7 +16,8 @@ from typing import Literal
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.bench import stages as bench_stages
 from mjxbench.bench.stages import RL_DEMO_REQUIRE, collect, finished, run, stage1_store, stage2_demos  # noqa: F401  (finished, RL_DEMO_REQUIRE: also experiments/demo_sources.py)
-from mjxbench.commands import finetune_flow_head, train_dqn, train_mlp
+from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
+from mjxbench.demos.expert import ExpertConfig
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
 from mjxbench.bench.robustness import RobustnessConfig
@@ -55,6 +56,10 @@ class Args:
     # Stage II heads' training (finetune_flow_head.py's defaults, sized for its CPU default run).
     vla_train: TrainConfig = TrainConfig()
     image_collect_batch: int = 10  # Stage II demonstrations collected per batch (more on a GPU)
+    # The scripted expert of every collected store (its noise acts in ee_delta only): the collection
+    # CLI's. Ground's heads need --demo-expert.carry-noise 0.3: demonstrations that show corrections
+    # on the way to the frame (issue 13; mjxbench.demos.expert.ExpertConfig.carry_noise).
+    demo_expert: ExpertConfig = collect_demos.Args().expert
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
     # Stage I keeps demonstrations reaching this stage; None: RL_DEMO_REQUIRE's per scene.
     rl_demo_require: Literal["pickup", "place", "align"] | None = None

@@ -32,7 +32,10 @@ class Args:
 
 def demo_source(args: Args, env):
     """-> (policy, its params, what the store's config records about the source)."""
-    info = {"expert": dataclasses.asdict(args.expert)}  # an expert store's config as before operators existed
+    expert = dataclasses.asdict(args.expert)
+    if not args.expert.carry_noise:  # as stores recorded it before carry noise existed: they stay resumable
+        expert = {k: v for k, v in expert.items() if k not in ("carry_noise", "quiet_radius")}
+    info = {"expert": expert}  # an expert store's config as before operators existed
     if args.source == "expert":
         return make_expert(env, args.expert), None, info
     info.update(source="operator", operator=dataclasses.asdict(args.operator))

@@ -8,7 +8,8 @@ desired pose uses the grasp measured at attachment, so an off-centre grasp still
 
 It is a `Policy` (carry = phase and grasp), runs batched under vmap/scan, and drives either action
 space: ee_delta directly, joint_delta by quantising the IK step to one joint's +/-0.1 rad move.
-Optional noise (per-step action noise, per-episode waypoint jitter) gives datasets variety. It
+Optional noise (per-step action noise, more of it while carrying the piece, per-episode waypoint
+jitter) gives datasets variety and shows the corrections a learner needs. It
 perturbs only what is executed: the carry's `label` is the action the noiseless expert intends
 from the same observation and phase (no action noise, the un-jittered pre-place waypoint), which
 is what demonstrations record as the action label (mjxbench.demos.collect).
@@ -46,6 +47,12 @@ class ExpertConfig:
     gain: float = 1.0
     max_speed: float = 0.6  # fraction of the action range used for translation
     action_noise: float = 0.0  # std of Gaussian noise added to ee_delta actions
+    # Extra std of that noise while the piece is carried (lift, transport) and is farther than
+    # `quiet_radius` m from the target: demonstrations then show the corrections from the
+    # deviations a learner makes on the way (DART-style, labels stay clean); the last stretch is
+    # quiet so the expert still meets its tight pre-place tolerances.
+    carry_noise: float = 0.0
+    quiet_radius: float = 0.15
     waypoint_jitter: float = 0.0  # m, per-episode uniform offset of the pre-place waypoint
     release_steps: int = 4
 
@@ -200,9 +207,12 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
     if env.action_space == ctl.EE_DELTA:
 
         def apply(params, obs, carry, key):
+            far = jnp.linalg.norm(obs["object"][:3] - obs["target"][:3]) > cfg.quiet_radius
+            carrying = ((carry.phase == LIFT) | (carry.phase == PREPLACE)) & far
             want_pos, clean_pos, want_quat, suction, carry = plan(obs, carry)
             action = ee_action(obs, want_pos, want_quat, suction)
-            noise = cfg.action_noise * jax.random.normal(key, (7,)).at[6].set(0.0)
+            std = jnp.where(carrying, np.hypot(cfg.action_noise, cfg.carry_noise), cfg.action_noise)
+            noise = std * jax.random.normal(key, (7,)).at[6].set(0.0)
             label = ee_action(obs, clean_pos, want_quat, suction)
             return jnp.clip(action + noise, -1.0, 1.0), carry._replace(label=label)
 
