@@ -62,7 +62,8 @@ sysinfo() {
 # Stage II on a GPU: the paper's demonstrations collected 50 at a time, and heads trained longer than
 # finetune_flow_head.py's CPU default (1000 steps at batch 32 is ~4 passes over 100 desk demos).
 # Not --resume: it refuses a head with no checkpoint yet, and 4000 steps retrain in under a minute there.
-STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse)
+# STAGE2_EXTRA: more benchmark.py flags for every head of the call (e.g. --demo-expert.carry-noise 0.3).
+STAGE2_GPU=(--image-collect-batch 50 --vla-train.steps 4000 --vla-train.batch-size 64 --reuse ${STAGE2_EXTRA:-})
 
 # The paper protocol's trainer runs and result JSONs; then archive() puts them, and the trained
 # policies' artifacts (inference parameters, a few MiB each, shipped from the CPU), into one file
