@@ -1,0 +1,135 @@
+"""Robustness of the shipped VLA heads: their rows of the success-vs-perturbation-magnitude curves.
+
+    python -m mjxbench.bench.robustness_vla [--out results/robustness] [--vla.policies desk_pi0 ground_pi05]
+        [--vla.eval-rollouts 50] [--robustness.magnitudes 0 0.5 1 1.5 2]
+
+A VLA head renders two cameras per control step, so its rows cost far more than the RL ones and
+get their own placement count (`eval_rollouts`, default the RL rows'). They run the RL rows'
+program shape (`robustness.curve`: the magnitude is data, every magnitude sees the same test
+placements, the same unit draws scaled by m); the shipped heads are built with the lockstep
+cond (their artifact's `lockstep`), so the backbone and the chunk sampler run only at replan
+steps, for the whole batch at once.
+
+`--stage robustness` adds these rows to the RL ones (mjxbench.bench.stages); this command adds
+them to an existing <out>/robustness.{json,md,png} without re-evaluating the RL rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+from mjxbench.bench import robustness
+from mjxbench.eval.loading import LEARNED
+from mjxbench.policies import artifact
+from mjxbench.provenance import provenance, write_result_json
+
+VLA_FAMILIES = LEARNED["flow"][0]
+
+
+@dataclasses.dataclass(frozen=True)
+class VLARobustnessConfig:
+    # Shipped heads (directory names under --policies); the best per scene at 1x (Table 2).
+    policies: tuple[str, ...] = ("desk_pi0", "ground_pi05")
+    eval_rollouts: int | None = None  # test placements per magnitude; None: the RL rows' (--robustness.eval-rollouts)
+
+    def __post_init__(self):
+        if self.eval_rollouts is not None and self.eval_rollouts < 1:
+            raise ValueError(f"eval_rollouts={self.eval_rollouts} must be >= 1 or None (None: the RL rows' count)")
+
+
+def heads(policies_dir: pathlib.Path, names: tuple[str, ...], scenes: tuple[str, ...] | None = None) -> dict[str, pathlib.Path]:
+    """{name: artifact path} of the VLA heads `names` under `policies_dir` (of `scenes`, if given)."""
+    policies_dir = pathlib.Path(policies_dir)
+    found = {}
+    for name in names:
+        path = policies_dir / name
+        if not artifact.is_artifact(path):
+            have = sorted(d.name for d in policies_dir.glob("*") if artifact.is_artifact(d)
+                          and artifact.read_spec(d).family in VLA_FAMILIES) if policies_dir.is_dir() else []
+            raise FileNotFoundError(f"no policy artifact {str(path)!r}; VLA heads under {policies_dir}: {have}")
+        spec = artifact.read_spec(path)
+        if spec.family not in VLA_FAMILIES:
+            raise ValueError(f"{path} holds a {spec.family!r} policy, not a VLA head ({VLA_FAMILIES}); "
+                             "its curve is an RL row (--robust-families)")
+        if scenes is None or spec.scene in scenes:
+            found[name] = path
+    return found
+
+
+def curves(paths: dict[str, pathlib.Path], config: robustness.RobustnessConfig, vla: VLARobustnessConfig,
+           out: pathlib.Path, machine: dict) -> dict[str, dict]:
+    """Each head's curve on the RL rows' magnitudes and placement stream, written to <out>/<name>.json."""
+    config = dataclasses.replace(config, eval_rollouts=vla.eval_rollouts or config.eval_rollouts)
+    result = {}
+    for name, path in paths.items():
+        result[name] = robustness.curve(path, config)
+        payload = {**result[name], "machine": machine,
+                   **provenance({"robustness": dataclasses.asdict(config), "vla": dataclasses.asdict(vla)})}
+        write_result_json(pathlib.Path(out) / f"{name}.json", payload)
+    return result
+
+
+def placements_note(curves_by_name: dict[str, dict]) -> str:
+    """The md's line on rows evaluated on fewer placements than the others (they share the first ones)."""
+    counts = {name: c["eval_rollouts"] for name, c in curves_by_name.items()}
+    most = max(counts.values(), default=0)
+    fewer = {name: n for name, n in counts.items() if n < most}
+    if not fewer:
+        return ""
+    rows = ", ".join(f"{name}: {n}" for name, n in fewer.items())
+    return (f"\n\nFewer test placements per magnitude for {rows} (the first of the same stream, each "
+            "VLA step renders two cameras); the other rows use " f"{most}.")
+
+
+def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict) -> list[pathlib.Path]:
+    """Rewrite <out>/robustness.{json,md,png} with `vla_curves` added to the rows it lists."""
+    from mjxbench.bench.stages import write
+
+    out = pathlib.Path(out)
+    summary = json.loads((out / "robustness.json").read_text())
+    names = [n for n in summary["policies"] if n not in vla_curves]
+    # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
+    ablation = [n for n in names if n in summary.get("ablation", {})]
+    ordered = [n for n in names if n not in ablation] + ablation
+    rows = {n: json.loads((out / f"{n}.json").read_text()) for n in ordered} | vla_curves
+    config = summary["config"]
+    summary.update(policies=sorted(rows), vla=summary_extra)
+    title = (f"Success vs perturbation magnitude ({config['eval_rollouts']} test placements per magnitude; 1x = the "
+             f"'{config['perturbation']}' range the policies were trained on)")
+    md = title + "\n\n" + robustness.table(rows) + placements_note(rows)
+    return write(out, "robustness", summary, md, robustness.figure(rows))
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: pathlib.Path = pathlib.Path("results/robustness")  # holds the RL rows' robustness.json
+    policies: pathlib.Path = pathlib.Path("checkpoints")
+    robustness: robustness.RobustnessConfig = robustness.RobustnessConfig(magnitudes=(0.0, 0.5, 1.0, 1.5, 2.0))
+    vla: VLARobustnessConfig = VLARobustnessConfig()
+
+
+def main(args: Args) -> list[pathlib.Path]:
+    summary = json.loads((args.out / "robustness.json").read_text())
+    if [float(m) for m in summary["config"]["magnitudes"]] != list(args.robustness.magnitudes) or \
+            summary["config"]["seed"] != args.robustness.seed:
+        raise ValueError(f"{args.out}/robustness.json's rows use magnitudes {summary['config']['magnitudes']}, seed "
+                         f"{summary['config']['seed']}; pass the same (--robustness.magnitudes, --robustness.seed)")
+    t0, c0 = time.perf_counter(), time.process_time()
+    machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
+    rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)
+    extra = {"policies": sorted(rows), "config": dataclasses.asdict(args.vla), "machine": machine,
+             "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+             "command": artifact.default_command(), **provenance(args)}
+    return add_rows(args.out, rows, extra)
+
+
+if __name__ == "__main__":
+    import tyro
+
+    for path in main(tyro.cli(Args)):
+        print(f"wrote {path}")
