@@ -4,11 +4,14 @@
         [--vla.eval-rollouts 50] [--robustness.magnitudes 0 0.5 1 1.5 2]
 
 A VLA head renders two cameras per control step, so its rows cost far more than the RL ones and
-get their own placement count (`eval_rollouts`, default the RL rows'). They run the RL rows'
-program shape (`robustness.curve`: the magnitude is data, every magnitude sees the same test
-placements, the same unit draws scaled by m); the shipped heads are built with the lockstep
-cond (their artifact's `lockstep`), so the backbone and the chunk sampler run only at replan
-steps, for the whole batch at once.
+get their own placement count (`eval_rollouts`, default the RL rows'). As in the RL rows
+(`robustness.curve`) the magnitude is data and every magnitude sees the same test placements (the
+same unit draws scaled by m), but the magnitude is a per-rollout input of the evaluator's rollout
+batch (`make_rollout(...)(params, keys, magnitude)`, as its fixed-placement column), not a vmap
+over settings around it: the heads' lockstep conds (the backbone, the renderers and the chunk
+sampler run only at replan steps, for the whole batch) leak a tracer when an outer vmap batches
+the env (jax 0.10.2: "No constant handler for type DynamicJaxprTracer" at lowering). One compiled
+program runs one magnitude's placements per call, so every magnitude reuses it.
 
 `--stage robustness` adds these rows to the RL ones (mjxbench.bench.stages); this command adds
 them to an existing <out>/robustness.{json,md,png} without re-evaluating the RL rows.
@@ -23,8 +26,18 @@ import pathlib
 import time
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
 from mjxbench.bench import robustness
+from mjxbench.bench.grid import CHUNK_STEPS
+from mjxbench.envs import make
+from mjxbench.envs.placements import placement_keys
+from mjxbench.eval.evaluator import STAGES, make_rollout
 from mjxbench.eval.loading import LEARNED
+from mjxbench.eval.stats import rate_with_ci
+from mjxbench.sharding import batch_sharding
 from mjxbench.policies import artifact
 from mjxbench.provenance import provenance, write_result_json
 
@@ -61,13 +74,49 @@ def heads(policies_dir: pathlib.Path, names: tuple[str, ...], scenes: tuple[str,
     return found
 
 
+def curve(path, config: robustness.RobustnessConfig) -> dict:
+    """`robustness.curve`'s result for the VLA head at `path`: success at every magnitude."""
+    path = pathlib.Path(path)
+    spec = artifact.read_spec(path)
+    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
+                episode_steps=robustness.episode_steps(path))
+    env = artifact.env_for(path, base)  # the cameras the head was trained on
+    policy, params = artifact.load(path, env)
+    steps, n = int(base.episode_steps), config.eval_rollouts
+    n_dev = jax.local_device_count()
+    batch = -(-n // n_dev) * n_dev  # equal shares per device; the padding rollouts are dropped
+    sharding = batch_sharding(n_dev)
+    replicated = NamedSharding(sharding.mesh, PartitionSpec())
+    run = jax.jit(make_rollout(env, policy, steps, chunk_steps=CHUNK_STEPS),
+                  in_shardings=(replicated, sharding, sharding), out_shardings=sharding)
+    params = jax.device_put(params, replicated)
+    keys = placement_keys("test", config.seed, np.arange(batch))
+    rows, timing = [], {"magnitude_seconds": []}
+    t0, c0 = time.perf_counter(), time.process_time()
+    for m in config.magnitudes:
+        t = time.perf_counter()
+        rows.append({k: v[:n] for k, v in jax.device_get(run(params, keys, np.full(batch, m, np.float32))).items()})
+        timing["magnitude_seconds"].append(time.perf_counter() - t)
+        print(f"robustness {path} at {m:g}x: pickup {rows[-1]['pickup'].mean():.2f} place {rows[-1]['place'].mean():.2f} "
+              f"({timing['magnitude_seconds'][-1]:.0f}s)", flush=True)
+    timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
+    return {
+        "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
+        "magnitudes": list(config.magnitudes), "eval_rollouts": n,
+        **{stage: [rate_with_ci(np.asarray(r[stage], bool)) for r in rows] for stage in STAGES},
+        "peak_force": [float(np.mean(r["peak_force"])) for r in rows],
+        "per_rollout": {stage: [np.asarray(r[stage]).tolist() for r in rows] for stage in STAGES},
+        "timing": timing,
+    }
+
+
 def curves(paths: dict[str, pathlib.Path], config: robustness.RobustnessConfig, vla: VLARobustnessConfig,
            out: pathlib.Path, machine: dict) -> dict[str, dict]:
     """Each head's curve on the RL rows' magnitudes and placement stream, written to <out>/<name>.json."""
     config = dataclasses.replace(config, eval_rollouts=vla.eval_rollouts or config.eval_rollouts)
     result = {}
     for name, path in paths.items():
-        result[name] = robustness.curve(path, config)
+        result[name] = curve(path, config)
         payload = {**result[name], "machine": machine,
                    **provenance({"robustness": dataclasses.asdict(config), "vla": dataclasses.asdict(vla)})}
         write_result_json(pathlib.Path(out) / f"{name}.json", payload)
