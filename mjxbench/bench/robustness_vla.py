@@ -74,15 +74,22 @@ def heads(policies_dir: pathlib.Path, names: tuple[str, ...], scenes: tuple[str,
     return found
 
 
+def env_of(path, config: robustness.RobustnessConfig):
+    """The env the head at `path` is evaluated on: its scene at the policy's episode length, with
+    the cameras it was trained on; reset(key, magnitude) scales the perturbation."""
+    spec = artifact.read_spec(path)
+    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
+                episode_steps=robustness.episode_steps(path))
+    return artifact.env_for(path, base)
+
+
 def curve(path, config: robustness.RobustnessConfig) -> dict:
     """`robustness.curve`'s result for the VLA head at `path`: success at every magnitude."""
     path = pathlib.Path(path)
     spec = artifact.read_spec(path)
-    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
-                episode_steps=robustness.episode_steps(path))
-    env = artifact.env_for(path, base)  # the cameras the head was trained on
+    env = env_of(path, config)
     policy, params = artifact.load(path, env)
-    steps, n = int(base.episode_steps), config.eval_rollouts
+    steps, n = int(env.episode_steps), config.eval_rollouts
     n_dev = jax.local_device_count()
     batch = -(-n // n_dev) * n_dev  # equal shares per device; the padding rollouts are dropped
     sharding = batch_sharding(n_dev)

@@ -2,8 +2,9 @@
 
     --stage sweep       sample efficiency: success vs 10, 20, ..., 200 demonstrations per learner
                         (mjxbench.bench.sweep), -> <out>/sweep/<scene>.{json,md,png} per scene of --rl-scenes
-    --stage robustness  success vs perturbation magnitude of the shipped policies in --policies, and
-                        the DQN noise-injection ablation (Stage I's DQN, noise off and on; off reuses
+    --stage robustness  success vs perturbation magnitude of the shipped policies in --policies (the RL
+                        families of --robust-families and the VLA heads of --robustness-vla.policies,
+                        mjxbench.bench.robustness_vla), and the DQN noise-injection ablation (Stage I's DQN, noise off and on; off reuses
                         Stage I's run under --stage all or --reuse), -> <out>/robustness/
     --stage 3           best RL vs best VLA per scene from <out>'s result files (mjxbench.bench.compare),
                         -> <out>/stage3/comparison.{json,md,png}
@@ -24,7 +25,7 @@ from mjxbench.commands import collect_demos, train_dqn
 from mjxbench.agents.dqn import NoiseConfig
 from mjxbench.demos.collect import CollectConfig
 from mjxbench.learn.demos import load_demos
-from mjxbench.bench import compare, robustness, sweep
+from mjxbench.bench import compare, robustness, robustness_vla, sweep
 from mjxbench.envs import make
 from mjxbench.policies import artifact
 from mjxbench.provenance import provenance, to_json_safe, write_result_json
@@ -175,12 +176,17 @@ def robustness_stage(args) -> list[pathlib.Path]:
             payload["ablation"] = {"noise": name.rsplit("_", 1)[1], "training": ablation[name],
                                    "dqn": dataclasses.asdict(args.ablation)}
         written.append(write_result_json(out / f"{name}.json", payload))
+    vla = robustness_vla.heads(args.policies, args.robustness_vla.policies, args.scenes)
+    curves |= robustness_vla.curves(vla, config, args.robustness_vla, out, machine())
+    written += [out / f"{name}.json" for name in vla]
     summary = {"policies": sorted(curves), "ablation": ablation, "machine": machine(),
+               "vla": {"policies": sorted(vla), "config": dataclasses.asdict(args.robustness_vla)},
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick}, **provenance(config)}
     title = (f"Success vs perturbation magnitude ({config.eval_rollouts} test placements per magnitude; 1x = the "
              f"'{config.perturbation}' range the policies were trained on)")
-    return written + write(out, "robustness", summary, title + "\n\n" + robustness.table(curves), robustness.figure(curves))
+    md = title + "\n\n" + robustness.table(curves) + robustness_vla.placements_note(curves)
+    return written + write(out, "robustness", summary, md, robustness.figure(curves))
 
 
 def stage3(args) -> list[pathlib.Path]:

@@ -20,6 +20,7 @@ from mjxbench.commands import finetune_flow_head, train_dqn, train_mlp
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig, FitConfig
 from mjxbench.bench.robustness import RobustnessConfig
+from mjxbench.bench.robustness_vla import VLARobustnessConfig
 from mjxbench.bench.sweep import SweepConfig
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval import report
@@ -64,6 +65,7 @@ class Args:
     robustness: RobustnessConfig = RobustnessConfig()  # --stage robustness: magnitudes, placements
     policies: pathlib.Path = pathlib.Path("checkpoints")  # shipped policies robustness (and Stage III) evaluate
     robust_families: tuple[str, ...] = bench_stages.RL_FAMILIES  # of --policies; the VLA ones render cameras
+    robustness_vla: VLARobustnessConfig = VLARobustnessConfig()  # the VLA heads of --policies robustness evaluates
     # The DQN of the noise-injection ablation (noise off and on): Stage I's, whose run is then the off arm.
     ablation: DQNConfig = train_dqn.Args().dqn
 
@@ -83,7 +85,7 @@ def quick(args: Args) -> Args:
                                   bc=dataclasses.replace(args.sweep.bc, fit=tiny),
                                   dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, steps_per_chunk=100)),
         robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), eval_rollouts=4),
-        robust_families=("mlp",), ablation=QUICK_DQN)
+        robust_families=("mlp",), robustness_vla=VLARobustnessConfig(policies=()), ablation=QUICK_DQN)
 
 
 QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4)
