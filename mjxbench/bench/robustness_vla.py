@@ -39,7 +39,7 @@ from mjxbench.eval.loading import LEARNED
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.sharding import batch_sharding
 from mjxbench.policies import artifact
-from mjxbench.provenance import provenance, write_result_json
+from mjxbench.provenance import git_revision, package_versions, provenance, write_result_json
 
 VLA_FAMILIES = LEARNED["flow"][0]
 
@@ -130,16 +130,25 @@ def curves(paths: dict[str, pathlib.Path], config: robustness.RobustnessConfig, 
     return result
 
 
-def placements_note(curves_by_name: dict[str, dict]) -> str:
-    """The md's line on rows evaluated on fewer placements than the others (they share the first ones)."""
-    counts = {name: c["eval_rollouts"] for name, c in curves_by_name.items()}
-    most = max(counts.values(), default=0)
-    fewer = {name: n for name, n in counts.items() if n < most}
-    if not fewer:
+def note(curves_by_name: dict[str, dict], vla_names, seed: int) -> str:
+    """The md's paragraph on the VLA rows: their placements, program and provenance ("" without VLA rows)."""
+    vla = {name: curves_by_name[name] for name in vla_names}
+    if not vla:
         return ""
-    rows = ", ".join(f"{name}: {n}" for name, n in fewer.items())
-    return (f"\n\nFewer test placements per magnitude for {rows} (the first of the same stream, each "
-            "VLA step renders two cameras); the other rows use " f"{most}.")
+    most = max(c["eval_rollouts"] for c in curves_by_name.values())
+    counts = ", ".join(f"{name} {c['eval_rollouts']}" for name, c in vla.items())
+    steps = ", ".join(f"{name} {c['max_steps']}" for name, c in vla.items())
+    versions = package_versions()
+    # A redraw reads the rows' JSONs: their git revision, not the redrawing one.
+    revs = ", ".join(sorted({c.get("git_rev") or git_revision() for c in vla.values()}))
+    fewer = "" if all(c["eval_rollouts"] == most for c in vla.values()) else (
+        f" (the first of the other rows' {most}: each VLA step renders two cameras)")
+    return (f"\n\nVLA rows ({', '.join(vla)}; mjxbench.bench.robustness_vla): test placements per magnitude "
+            f"{counts}{fewer}, seed {seed} of the same test stream as the RL rows, episode steps {steps}; the "
+            "magnitude is a per-rollout input of one compiled rollout program. At 0x their rollouts share the "
+            "one fixed placement but not the flow head's sampling noise (an RL row's 0x is one rollout "
+            f"{most} times). git {revs}, jax {versions.get('jax')}, mujoco {versions.get('mujoco')}, "
+            f"mujoco-mjx {versions.get('mujoco-mjx')}.")
 
 
 def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict) -> list[pathlib.Path]:
@@ -157,7 +166,7 @@ def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict
     summary.update(policies=sorted(rows), vla=summary_extra)
     title = (f"Success vs perturbation magnitude ({config['eval_rollouts']} test placements per magnitude; 1x = the "
              f"'{config['perturbation']}' range the policies were trained on)")
-    md = title + "\n\n" + robustness.table(rows) + placements_note(rows)
+    md = title + "\n\n" + robustness.table(rows) + note(rows, vla_curves, config["seed"])
     return write(out, "robustness", summary, md, robustness.figure(rows))
 
 
@@ -167,6 +176,7 @@ class Args:
     policies: pathlib.Path = pathlib.Path("checkpoints")
     robustness: robustness.RobustnessConfig = robustness.RobustnessConfig(magnitudes=(0.0, 0.5, 1.0, 1.5, 2.0))
     vla: VLARobustnessConfig = VLARobustnessConfig()
+    redraw: bool = False  # only redraw robustness.{md,png} from the VLA rows' JSONs in --out (no evaluation)
 
 
 def main(args: Args) -> list[pathlib.Path]:
@@ -175,6 +185,9 @@ def main(args: Args) -> list[pathlib.Path]:
             summary["config"]["seed"] != args.robustness.seed:
         raise ValueError(f"{args.out}/robustness.json's rows use magnitudes {summary['config']['magnitudes']}, seed "
                          f"{summary['config']['seed']}; pass the same (--robustness.magnitudes, --robustness.seed)")
+    if args.redraw:
+        return add_rows(args.out, {n: json.loads((args.out / f"{n}.json").read_text()) for n in args.vla.policies},
+                        summary["vla"])
     t0, c0 = time.perf_counter(), time.process_time()
     machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
     rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)

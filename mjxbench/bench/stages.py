@@ -185,7 +185,7 @@ def robustness_stage(args) -> list[pathlib.Path]:
                "benchmark": {"command": artifact.default_command(), "quick": args.quick}, **provenance(config)}
     title = (f"Success vs perturbation magnitude ({config.eval_rollouts} test placements per magnitude; 1x = the "
              f"'{config.perturbation}' range the policies were trained on)")
-    md = title + "\n\n" + robustness.table(curves) + robustness_vla.placements_note(curves)
+    md = title + "\n\n" + robustness.table(curves) + robustness_vla.note(curves, vla, config.seed)
     return written + write(out, "robustness", summary, md, robustness.figure(curves))
 
 
