@@ -8,10 +8,11 @@ get their own placement count (`eval_rollouts`, default the RL rows'). As in the
 (`robustness.curve`) the magnitude is data and every magnitude sees the same test placements (the
 same unit draws scaled by m), but the magnitude is a per-rollout input of the evaluator's rollout
 batch (`make_rollout(...)(params, keys, magnitude)`, as its fixed-placement column), not a vmap
-over settings around it: the heads' lockstep conds (the backbone, the renderers and the chunk
-sampler run only at replan steps, for the whole batch) leak a tracer when an outer vmap batches
-the env (jax 0.10.2: "No constant handler for type DynamicJaxprTracer" at lowering). One compiled
-program runs one magnitude's placements per call, so every magnitude reuses it.
+over settings around it: the grid's settings vmap around a head's rollout, whose lockstep conds
+run the backbone, the renderers and the chunk sampler only at replan steps for the whole batch,
+fails to lower (jax 0.10.2: "No constant handler for type DynamicJaxprTracer"; a closed-over
+tracer, not diagnosed further). One compiled program runs one magnitude's placements per call,
+so every magnitude reuses it.
 
 `--stage robustness` adds these rows to the RL ones (mjxbench.bench.stages); this command adds
 them to an existing <out>/robustness.{json,md,png} without re-evaluating the RL rows.
@@ -191,7 +192,7 @@ def main(args: Args) -> list[pathlib.Path]:
     t0, c0 = time.perf_counter(), time.process_time()
     machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
     rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)
-    extra = {"policies": sorted(rows), "config": dataclasses.asdict(args.vla), "machine": machine,
+    extra = {"policies": sorted(rows), "machine": machine,
              "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
              "command": artifact.default_command(), **provenance(args)}
     return add_rows(args.out, rows, extra)

@@ -85,7 +85,9 @@ def quick(args: Args) -> Args:
                                   bc=dataclasses.replace(args.sweep.bc, fit=tiny),
                                   dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, steps_per_chunk=100)),
         robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), eval_rollouts=4),
-        robust_families=("mlp",), robustness_vla=VLARobustnessConfig(policies=()), ablation=QUICK_DQN)
+        robust_families=("mlp",), ablation=QUICK_DQN,
+        # No VLA head unless asked for (each renders two cameras per step).
+        robustness_vla=args.robustness_vla if args.robustness_vla != defaults.robustness_vla else VLARobustnessConfig(policies=()))
 
 
 QUICK_DQN = DQNConfig(offline_updates=100, online_iterations=20, steps_per_chunk=10, num_envs=4)
