@@ -13,8 +13,11 @@ import pytest
 
 from mjxbench.agents.mlp_bc import FitConfig, make_fit
 from mjxbench.agents.networks import MLP
-from mjxbench.bench import compare, sweep
+from mjxbench.bench import compare, grid, sweep
 from mjxbench.commands import benchmark
+from mjxbench.envs import make
+from mjxbench.eval.evaluator import EvalConfig, Evaluator
+from mjxbench.policies import stateless
 
 STAGES = ("pickup", "place", "align")
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -147,6 +150,25 @@ def test_masked_fit_step_samples_only_the_leading_rows():
     state = jax.jit(lambda k: jax.lax.fori_loop(0, 20, lambda _, s: fitter.step(s, data, 5), fitter.init(k)))(
         jax.random.PRNGKey(0))
     assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree_util.tree_leaves(state.params))
+
+
+def test_grid_runs_every_setting_as_the_evaluator_runs_it():
+    # Settings differ in params (the policy plays one lattice action: 0 holds, 1 turns joint 0) and
+    # in magnitude (0: the fixed placement, as the evaluator's fixed rollouts draw it).
+    steps = 30  # two of the grid's 25-step chunks: its early-stop loop runs
+    env = make("desk", action_space="joint_delta", perturbation="paper", episode_steps=steps)
+    policy = stateless(lambda action, obs, key: action)
+    settings = (np.array([0, 1, 0, 1], np.int32), np.array([1, 1, 0, 0], np.float32))
+    out = grid.grid_outcomes(env, policy, steps, settings, 2)
+    assert out["final_distance"].shape == (4, 2)
+    evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=2, fixed_rollouts=2))
+    for action in (0, 1):
+        result = evaluator.evaluate(jnp.int32(action))
+        for row, part in ((action, result), (2 + action, result["fixed"])):
+            np.testing.assert_allclose(out["final_distance"][row], part["per_rollout"]["final_distance"], rtol=1e-5)
+            assert out["episode_length"][row].tolist() == part["per_rollout"]["episode_length"]
+    assert not np.allclose(out["final_distance"][0], out["final_distance"][1])  # the params reach the rollouts
+    assert not np.allclose(out["final_distance"][0], out["final_distance"][2])  # and the magnitude
 
 
 def test_minimum_count_is_the_first_count_reaching_the_threshold():

@@ -197,6 +197,9 @@ class DQNState(NamedTuple):
     alpha: jax.Array
     updates: jax.Array
     iterations: jax.Array  # online iterations done
+    # The online phase's noise injection, [observation std, action slip probability] (zeros: off).
+    # Data, not a constant of the program: both arms of the noise ablation run one compiled program.
+    noise: jax.Array
 
 
 class Trainer(NamedTuple):
@@ -282,6 +285,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
             alpha=jnp.asarray(alpha, jnp.float32),
             updates=jnp.zeros((), jnp.int32),
             iterations=jnp.zeros((), jnp.int32),
+            noise=jnp.asarray((noise.obs_std, noise.action_prob) if noise.enabled else (0.0, 0.0), jnp.float32),
         )
 
     def sample_loss(params, target_params, alpha, b):
@@ -374,17 +378,15 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
         current = jax.tree_util.tree_map(
             lambda f, s: jnp.where(jnp.reshape(ended, (-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state.env)
         feats = jax.vmap(obs_features)(current.obs)
-        if noise.enabled:
-            feats = feats + noise.obs_std * obs_std * jax.random.normal(k_obs, feats.shape)
+        # Without noise (zeros) both lines change nothing: + 0.0, and no draw is below probability 0.
+        feats = feats + state.noise[0] * obs_std * jax.random.normal(k_obs, feats.shape)
         head, inputs = jax.vmap(lambda f: encoder.encode(consts, f))(feats)
         q = jax.vmap(lambda x, h: q_values(net, state.params, x)[h])(inputs, head)
         random = jax.random.randint(k_rand, (n_env,), 0, A, jnp.int32)
         eps = epsilon(state.iterations)
         action = jnp.where(jax.random.uniform(k_eps, (n_env,)) < eps, random, jnp.argmax(q, -1).astype(jnp.int32))
-        executed = action
-        if noise.enabled:
-            slip = jax.random.uniform(k_act, (n_env,)) < noise.action_prob
-            executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
+        slip = jax.random.uniform(k_act, (n_env,)) < state.noise[1]
+        executed = jnp.where(slip, jax.random.randint(k_exec, (n_env,), 0, A, jnp.int32), action)
         nxt = step_envs(current, executed)
         next_feats = jax.vmap(obs_features)(nxt.obs)
         next_head, next_inputs = jax.vmap(lambda f: encoder.encode(consts, f))(next_feats)

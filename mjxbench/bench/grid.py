@@ -1,59 +1,54 @@
 """Rollout outcomes over a grid of settings x test placements, as one compiled program.
 
-A setting is whatever a rollout takes as data: a learner's parameters (one per demonstration
-count and training seed), a perturbation magnitude, both. `grid_outcomes(rollout, settings, n)`
-runs `rollout(setting, keys)` (a make_rollout batch: the rollouts' keys in, [n] outcomes out) on
-the first `n` placements of the test stream, vmapped over the settings,
-splits the settings axis across the local devices, and runs the grid in equal chunks of settings
-(XLA:CPU hangs on MJX batches above MAX_CPU_BATCH_PER_DEVICE per device), so a whole grid costs
-one compile whatever its size. Every setting sees the same placements: differences between
-settings are not placement luck.
+A setting is (policy params, perturbation magnitude): the sample-efficiency sweep varies the
+params (one per demonstration count and training seed) at magnitude 1, robustness the magnitude
+(1: the range the policy was trained on) at one policy's params. `grid_outcomes(env, policy,
+max_steps, settings, n)` runs every setting on the first `n` placements of the test stream in one
+program (make_rollout with settings=True: the settings axis vmapped inside its loops), splits the
+settings axis across the local devices, and runs the grid in equal chunks of settings (XLA:CPU
+hangs on MJX batches above MAX_CPU_BATCH_PER_DEVICE per device), so a whole grid costs one compile
+whatever its size. Every setting sees the same placements: differences between settings are not
+placement luck.
 
-`scaled_rollout` is the one setting shape the benchmark uses, (policy params, perturbation
-magnitude): the sample-efficiency sweep varies the params at magnitude 1, robustness the
-magnitude at one policy's params, so for the same policy structure, env and sizes both run one
-compiled program (the persistent cache finds the other's).
+The program is a stored one (`mjxbench.programs`) named by the env, the policy's identity and the
+sizes, and one instance serves every grid of the process: the sweep's MLP curve and the
+robustness curve of a shipped MLP artifact (the same policy structure, env and sizes) trace it once.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from mjxbench import programs
 from mjxbench.envs.placements import placement_keys
 from mjxbench.eval.evaluator import make_rollout
+from mjxbench.policies.core import env_identity
 from mjxbench.sharding import MAX_CPU_BATCH_PER_DEVICE, batch_sharding
 
 GPU_BATCH = 4096  # rollouts per program run off CPU (memory, not a hang)
 CHUNK_STEPS = 25  # steps between the grid's checks that every rollout has finished
 
-
-class Scaled:
-    """`env` whose resets draw perturbations at `magnitude` x its ranges (a traced value is fine)."""
-
-    def __init__(self, env, magnitude):
-        self._env, self._magnitude = env, magnitude
-
-    def reset(self, rng):
-        return self._env.reset(rng, self._magnitude)
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
+_PROGRAMS: dict = {}  # (identity, devices) -> the grid program of this process
 
 
-def scaled_rollout(env, policy, max_steps: int, observe_as: Callable = lambda env: env) -> Callable:
-    """rollout((params, magnitude), keys) for grid_outcomes: `policy` on `env` (seen through
-    `observe_as`, e.g. an artifact's camera wrapper) with the perturbation scaled by magnitude."""
-
-    def rollout(setting, keys):
-        params, magnitude = setting
-        return make_rollout(observe_as(Scaled(env, magnitude)), policy, max_steps, chunk_steps=CHUNK_STEPS)(params, keys)
-
-    return rollout
+def grid_program(env, policy, max_steps: int, n_dev: int):
+    """The jitted grid fn((params[S], magnitude[S]), keys[R]) -> {outcome: [S, R]} of `policy` on `env`."""
+    env_id = env_identity(env)
+    identity = None if env_id is None or policy.identity is None else ("grid", env_id, policy.identity, max_steps, CHUNK_STEPS)
+    key = (identity, n_dev)
+    if identity is not None and key in _PROGRAMS:
+        return _PROGRAMS[key]
+    rollout = make_rollout(env, policy, max_steps, chunk_steps=CHUNK_STEPS, settings=True)
+    sharding = batch_sharding(n_dev)
+    run = programs.jit(lambda setting, keys: rollout(setting[0], keys, setting[1]), name="grid", identity=identity,
+                       in_shardings=(sharding, NamedSharding(sharding.mesh, PartitionSpec())), out_shardings=sharding)
+    if identity is not None:
+        _PROGRAMS[key] = run
+    return run
 
 
 def leading(tree) -> int:
@@ -63,9 +58,11 @@ def leading(tree) -> int:
     return sizes.pop()
 
 
-def grid_outcomes(rollout: Callable, settings, n_rollouts: int, seed: int = 0, purpose: str = "test",
+def grid_outcomes(env, policy, max_steps: int, settings, n_rollouts: int, seed: int = 0, purpose: str = "test",
                   timing: dict | None = None) -> dict[str, np.ndarray]:
-    """{outcome: (settings, n_rollouts) array} of rollout(setting, keys) on placements 0..n_rollouts-1.
+    """{outcome: (settings, n_rollouts) array} of `policy` on `env` (as the policy observes it, e.g.
+    an artifact's camera wrapper) for max_steps steps on placements 0..n_rollouts-1, per setting
+    (params, magnitude) of `settings` (both with a leading settings axis).
 
     `timing`, if given, receives "first_run_seconds" (compile + first chunk), "seconds", "chunks".
     """
@@ -81,9 +78,7 @@ def grid_outcomes(rollout: Callable, settings, n_rollouts: int, seed: int = 0, p
     pad = np.minimum(np.arange(chunks * per_run), n - 1)
     padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[pad], settings)
     keys = placement_keys(purpose, seed, np.arange(n_rollouts))
-    sharding = batch_sharding(n_dev)
-    grid = jax.vmap(rollout, in_axes=(0, None))
-    run = jax.jit(grid, in_shardings=(sharding, NamedSharding(sharding.mesh, PartitionSpec())), out_shardings=sharding)
+    run = grid_program(env, policy, max_steps, n_dev)
     parts, t0 = [], time.perf_counter()
     for c in range(chunks):
         chunk = jax.tree_util.tree_map(lambda x, c=c: x[c * per_run:(c + 1) * per_run], padded)

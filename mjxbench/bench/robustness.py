@@ -18,7 +18,7 @@ import jax
 import numpy as np
 from matplotlib.figure import Figure
 
-from mjxbench.bench.grid import grid_outcomes, scaled_rollout
+from mjxbench.bench.grid import grid_outcomes
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import STAGES
 from mjxbench.eval.stats import rate_with_ci
@@ -53,15 +53,15 @@ def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | 
     # policy structure then runs the sweep's compiled grid program.
     base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
                 episode_steps=max_steps or episode_steps(path))
-    policy, params = artifact.load(path, artifact.env_for(path, base))
+    env = artifact.env_for(path, base)
+    policy, params = artifact.load(path, env)
     steps = int(base.episode_steps)
-    rollout = scaled_rollout(base, policy, steps, observe_as=lambda env: artifact.env_for(path, env))
     mags = np.asarray(config.magnitudes, np.float32)
     # The params are data, one copy per magnitude (not constants of the program).
     settings = (jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a), (len(mags), *np.shape(a))), params), mags)
     timing: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
-    out = grid_outcomes(rollout, settings, config.eval_rollouts, seed=config.seed, timing=timing)
+    out = grid_outcomes(env, policy, steps, settings, config.eval_rollouts, seed=config.seed, timing=timing)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
     print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.eval_rollouts} rollouts in "
           f"{timing['wall_seconds']:.0f}s ({timing['cpu_seconds']:.0f} CPU s)", flush=True)

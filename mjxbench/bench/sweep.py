@@ -29,19 +29,23 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.figure import Figure
 
-from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, q_policy, transitions
-from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, bc_policy, make_fit, seed_keys
+from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, transitions
+from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
+from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, seed_keys
 from mjxbench.agents.networks import MLP
 from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.learn.normalize import Normalizer
-from mjxbench.bench.grid import grid_outcomes, scaled_rollout
+from mjxbench.bench.grid import grid_outcomes
+from mjxbench.commands import train_mlp as mlp_command
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval.evaluator import STAGES
 from mjxbench.eval.stats import rate_with_ci
+from mjxbench.policies import artifact
 from mjxbench.sharding import batch_sharding
 
 LEARNERS = ("mlp", "dqn")
 THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
+DEADBAND = mlp_command.Args.deadband  # the MLP's joint_delta deadband: Stage I's (train_mlp.py's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +161,7 @@ def evaluate_grid(env, policy, params, config: SweepConfig, timing: dict | None 
     flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(c * s, *a.shape[2:]), params)
     # At magnitude 1 (the training range), the setting robustness varies: one grid program for both.
     settings = (flat, np.ones(c * s, np.float32))
-    out = grid_outcomes(scaled_rollout(env, policy, int(env.episode_steps)), settings, config.eval_rollouts,
+    out = grid_outcomes(env, policy, int(env.episode_steps), settings, config.eval_rollouts,
                         seed=config.eval_seed, timing=timing)
     return {k: v.reshape(c, s, config.eval_rollouts) for k, v in out.items()}
 
@@ -216,12 +220,17 @@ def run(env, episodes: Sequence, config: SweepConfig) -> dict:
     out = {}
     for learner in config.learners:
         t0, c0 = time.perf_counter(), time.process_time()
+        # The policies as their artifacts build them (the same identity): a shipped policy's
+        # robustness curve then runs the grid program this one traced.
         if learner == "mlp":
-            params, model = train_mlp(demo_steps(episodes, config.bc.smoothing), config)
-            policy = bc_policy(env, model)
+            steps = demo_steps(episodes, config.bc.smoothing)
+            params, _ = train_mlp(steps, config)
+            policy, _ = artifact.build("mlp", {"hidden": list(config.bc.hidden), "inputs": int(steps.obs.shape[1]),
+                                               "n_joints": int(steps.dq.shape[1]), "action_space": env.action_space,
+                                               "deadband": DEADBAND}, env)
         else:
             params, trainer = train_dqn(env, demo_steps(episodes), config)
-            policy = q_policy(env, trainer.net, trainer.encoder)
+            policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, config.dqn), env)
         jax.block_until_ready(params)
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}
         n = len(config.counts) * config.seeds

@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxbench.agents.dqn import DQNConfig, artifact_config, make_trainer, run_keys, select_alpha
+from mjxbench import programs
+from mjxbench.agents.dqn import DQNConfig, NoiseConfig, artifact_config, make_trainer, run_keys, select_alpha
 from mjxbench.agents.hrl import HRLConfig, make_hrl
 from mjxbench.agents.hrl import artifact_config as hrl_artifact_config
 from mjxbench.agents.mlp_bc import overfit_signal
@@ -28,6 +29,7 @@ from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
 from mjxbench.eval.report import format_rate, print_training_summary
 from mjxbench.policies import artifact
+from mjxbench.policies.core import env_identity
 from mjxbench.policies.export import recipe
 from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
@@ -80,6 +82,20 @@ def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
     }
 
 
+_CHUNKS: dict[str, dict] = {}  # this process's jitted DQN chunks, by what their trainer closes over
+
+
+def shared_chunks(args: Args, env, trainer) -> dict:
+    """The jitted chunks of an earlier run in this process whose trainer closes over the same env,
+    config and demonstration constants ({} to fill, else theirs): the benchmark's noise-ablation arm
+    then runs Stage I's DQN programs (the noise is state data) without tracing them again. HRL
+    trainers close over their subgoal network too, so each keeps its own."""
+    if args.agent != "dqn" or env_identity(env) is None:
+        return {}
+    key = programs.fingerprint(env_identity(env), dataclasses.replace(args.dqn, noise=NoiseConfig()), trainer.consts)
+    return _CHUNKS.setdefault(key, {})
+
+
 def main(args: Args) -> dict:
     t_start = time.perf_counter()
     env = make(args.scene, action_space="joint_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
@@ -106,13 +122,15 @@ def main(args: Args) -> dict:
     seeds = list(range(args.seeds))
     keys, alphas = run_keys(args.dqn, seeds)
     state = jax.jit(jax.vmap(trainer.init))(keys, alphas)
-    def chunk(fn, place=lambda tree: tree):
-        jitted = jax.jit(jax.vmap(fn, in_axes=(0, None, None)))
+    shared = shared_chunks(args, env, trainer)
+
+    def chunk(name, fn, place=lambda tree: tree):
+        jitted = shared.get(name) or shared.setdefault(name, jax.jit(jax.vmap(fn, in_axes=(0, None, None))))
         return lambda s: jitted(*place((s, trainer.demo, trainer.val)))
 
     # The online phase splits its envs over the host's devices; a resumed state arrives on one.
-    stages = [("offline", chunk(trainer.offline), trainer.offline_chunks),
-              ("online", chunk(trainer.online, trainer.place), trainer.online_chunks)]
+    stages = [("offline", chunk("offline", trainer.offline), trainer.offline_chunks),
+              ("online", chunk("online", trainer.online, trainer.place), trainer.online_chunks)]
 
     def postfix(stage, row):
         shown = {"td": np.mean(row["td"]), "val_acc": np.mean(row["val_accuracy"])}

@@ -64,7 +64,7 @@ def rollout_keys(seed: int, indices: np.ndarray, purpose: str = "test") -> jax.A
 
 
 def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, observe=None, label=None,
-                 chunk_steps=None):
+                 chunk_steps=None, settings: bool = False):
     """-> fn(params, keys[B], magnitude=None) -> per-rollout outcome dict of [B] arrays, and with
     `record` the trajectory ([B, max_steps, ...] leaves). `magnitude` ([B], optional) scales each
     rollout's perturbation (`env.reset(key, magnitude)`: 0 is the fixed placement); without it the
@@ -80,20 +80,33 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
     in ~60 of 300 steps). Step t always uses the t-th of the same per-step keys, so the outcomes
     equal those of the full-length scan.
 
-    The batch is vmapped inside the loops (reset, policy and env step each), not around them:
-    vmapping a while_loop of scans makes JAX re-batch every nested loop body to a fixpoint, which
-    doubled the trace time of this program (desk, 50 rollouts: 10.1 s -> 4.5 s, same outcomes).
+    With `settings`, one program runs a grid (mjxbench.bench.grid): `params` and `magnitude` (then
+    required) carry a leading axis of S settings (e.g. one policy's params per training run, or one
+    perturbation magnitude each), every setting runs the same [B] keys, and the outcomes are [S, B].
+
+    The batch (and the settings axis) is vmapped inside the loops (reset, policy and env step
+    each), not around them: vmapping a while_loop of scans makes JAX re-batch every nested loop
+    body to a fixpoint, which doubled the trace time of this program (desk, 50 rollouts: 10.1 s ->
+    4.5 s, same outcomes).
     """
     if record and chunk_steps is not None:
         raise ValueError("record=True needs the full-length scan (fixed-shape trajectories); pass chunk_steps=None.")
+    if record and settings:
+        raise ValueError("record=True records one batch of rollouts; pass settings=False.")
     chunk = int(chunk_steps or max_steps)
     n_chunks = -(-max_steps // chunk)
-    reset, step = jax.vmap(env.reset), jax.vmap(env.step)
-    init = jax.vmap(policy.init, in_axes=(None, 0, 0))
-    apply = jax.vmap(policy.apply, in_axes=(None, 0, 0, 0))
+
+    def batched(fn, in_axes=0):
+        # Rollouts share the params (in_axes None); settings, the outer axis, each have their own.
+        inner = jax.vmap(fn, in_axes=in_axes)
+        return jax.vmap(inner) if settings else inner
+
+    step = batched(env.step)
+    init = batched(policy.init, (None, 0, 0))
+    apply = batched(policy.apply, (None, 0, 0, 0))
     # After an episode ends (or past max_steps, in a padded last chunk) its state is held, so
     # latched metrics stay as they were.
-    hold_finished = jax.vmap(lambda hold, new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(hold, o, n), new, old))
+    hold_finished = batched(lambda hold, new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(hold, o, n), new, old))
 
     def rollout(params, keys, magnitude=None):
         def body(c, xs):
@@ -117,13 +130,21 @@ def make_rollout(env, policy: Policy, max_steps: int, record: bool = False, obse
             return jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, n))(ks), 1, 0)
 
         k_reset, k_init, k_run = split(keys, 3)
-        state = reset(k_reset) if magnitude is None else jax.vmap(env.reset)(k_reset, magnitude)
+        batch = (keys.shape[0],)
+        if settings:  # every setting runs the same rollouts' keys
+            if magnitude is None:
+                raise ValueError("settings=True: pass magnitude, one perturbation scale per setting ([S]; 1: as trained)")
+            batch = (jnp.shape(magnitude)[0], *batch)
+            k_reset, k_init = (jnp.broadcast_to(k, (batch[0], *k.shape)) for k in (k_reset, k_init))
+            magnitude = jnp.broadcast_to(jnp.asarray(magnitude)[:, None], batch)
+        state = batched(env.reset)(k_reset) if magnitude is None else batched(env.reset)(k_reset, magnitude)
         carry = init(params, state.obs, k_init)
         # split(k, n)[t] does not depend on n, so padding to whole chunks keeps step t's key.
         step_keys = split(k_run, n_chunks * chunk)
+        if settings:
+            step_keys = jnp.broadcast_to(step_keys[:, None], (step_keys.shape[0], *batch, *step_keys.shape[2:]))
         steps = jnp.arange(n_chunks * chunk, dtype=jnp.int32)
-        batch = keys.shape[0]
-        init_c = (state, carry, jnp.zeros((batch,), jnp.int32), jnp.zeros((batch,), bool))
+        init_c = (state, carry, jnp.zeros(batch, jnp.int32), jnp.zeros(batch, bool))
         traj = None
         if n_chunks == 1:
             final, traj = jax.lax.scan(body, init_c, (step_keys, steps))
