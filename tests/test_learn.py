@@ -5,7 +5,9 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mjxbench.learn.demos import DemoSteps
@@ -87,3 +89,56 @@ def test_vla_and_learn_do_not_import_the_rl_agents():
     offenders = [str(p.relative_to(root)) for sub in ("vla", "learn") for p in (root / sub).glob("*.py")
                  if "from mjxbench.agents" in p.read_text() or "import mjxbench.agents" in p.read_text()]
     assert not offenders, f"{offenders} import mjxbench.agents: move what they share into mjxbench.learn"
+
+
+def _suction_episode(label_on, attached, seed, n_joints=7):
+    """An Episode whose only content is its suction record: label (action/ee_delta's suction) on
+    over `label_on` steps, panel attached at the observations in `attached`; the rest is motion
+    noise so the regression has something to fit."""
+    from mjxbench.demos.dataset import Episode
+
+    t = 12
+    rng = np.random.default_rng(seed)
+    label = np.full(t, -1.0, np.float32)
+    label[list(label_on)] = 1.0
+    suction = np.zeros((t, 2), np.float32)
+    suction[1:, 0] = label[:-1] > 0  # the command in force at t is the label of step t-1
+    suction[list(attached), 1] = 1.0
+    pose = np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (t, 1))
+    arrays = {"obs/force": np.zeros((t, 6), np.float32), "obs/joints": rng.normal(size=(t, 2 * n_joints)).astype(np.float32),
+              "obs/object": pose, "obs/ee": pose, "obs/suction": suction, "obs/target": pose,
+              "action/joint_delta": np.zeros(t, np.int32),
+              "action/ee_delta": np.concatenate([rng.normal(size=(t, 6)).astype(np.float32), label[:, None]], 1),
+              **{f"stage/{s}": np.zeros(t, bool) for s in ("pickup", "place", "align")}}
+    return Episode(arrays=arrays, instruction="install the panel", scene="ground", seed=seed,
+                   success={"pickup": True, "place": False, "align": False}, n_joints=n_joints)
+
+
+def test_release_weight_selects_the_release_rows_and_one_is_the_unweighted_loss():
+    from mjxbench.agents import mlp_bc
+    from mjxbench.learn.demos import demo_steps
+
+    episodes = [
+        _suction_episode(range(2, 8), range(4, 9), 0),  # attached at obs 4..8, released by step 8
+        _suction_episode(range(1, 12), range(3, 12), 1),  # still holding at its end: no release
+        _suction_episode([], [], 2),  # starts with the label off right after one that held: no release
+        _suction_episode(range(0, 5), range(2, 7), 3),  # off from step 5, the panel comes away a step late
+    ]
+    steps = demo_steps(episodes)
+    rows = np.flatnonzero(steps.release_frames())
+    starts = np.r_[0, np.cumsum([ep.length - 1 for ep in episodes])[:-1]]
+    assert rows.tolist() == [starts[0] + 8, starts[3] + 5, starts[3] + 6]
+    assert steps.select(steps.episode != 1).release_frames().sum() == 3  # selecting rows keeps them
+
+    problem = mlp_bc.make_bc(steps, steps, mlp_bc.BCConfig(hidden=(8,)))
+    params = problem.fitter.init(jax.random.PRNGKey(0)).params
+    loss = mlp_bc.bc_loss(problem.model, problem.n_joints, problem.dq_norm, 1.0)
+    batch = problem.train
+    out = problem.model.apply(params, batch["x"])
+    n = problem.n_joints
+    per_row = (np.mean(np.square(out[:, :n] - problem.dq_norm.normalize(batch["dq"])), 1)
+               + np.asarray(optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"])))
+    assert np.all(np.asarray(batch["weight"]) == 1.0)
+    np.testing.assert_allclose(loss(params, batch)[0], per_row.mean(), rtol=1e-6)
+    heavy = {**batch, "weight": jnp.asarray(mlp_bc.row_weights(steps, 30.0))}
+    np.testing.assert_allclose(loss(params, heavy)[0], (per_row.sum() + 29 * per_row[rows].sum()) / len(per_row), rtol=1e-5)

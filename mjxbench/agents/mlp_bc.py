@@ -165,10 +165,16 @@ class BCConfig:
     overfit_tolerance: float = 0.05
     # Append the frozen backbone's agent-view features to the observation (needs demos with images).
     agent_image: bool = False
+    # Loss weight of the release rows (DemoSteps.release_frames: suction switched off while the
+    # panel is held), one per demonstration; 1 weighs every row alike. On ground the MLP picks up
+    # but almost never lets go without it (issue 13).
+    release_weight: float = 1.0
 
     def __post_init__(self):
         if self.suction_weight < 0:
             raise ValueError(f"suction_weight={self.suction_weight} must be >= 0")
+        if not self.release_weight > 0:
+            raise ValueError(f"release_weight={self.release_weight} must be > 0 (1: release rows weigh as any other)")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction={self.val_fraction} must be in (0, 1)")
 
@@ -206,19 +212,30 @@ def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> 
             "x": jnp.asarray(obs_norm.normalize(steps.obs)),
             "dq": jnp.asarray(steps.dq),
             "suction": jnp.asarray(steps.suction),
+            "weight": jnp.asarray(row_weights(steps, config.release_weight)),
         }
 
     fitter = make_fit(model, bc_loss(model, n, dq_norm, config.suction_weight), obs_norm.normalize(train.obs[0]), config.fit)
     return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
 
 
+def row_weights(steps: DemoSteps, release_weight: float) -> np.ndarray:
+    """(N,) float32 per-row loss weights: `release_weight` on the release rows, 1 elsewhere."""
+    return np.where(steps.release_frames(), release_weight, 1.0).astype(np.float32)
+
+
 def bc_loss(model: MLP, n: int, dq_norm: Normalizer, suction_weight: float) -> Callable:
-    """loss(params, batch {"x": standardised obs, "dq", "suction"}) -> (MSE + weighted BCE, aux)."""
+    """loss(params, batch {"x": standardised obs, "dq", "suction", "weight"}) -> (MSE + weighted BCE, aux).
+
+    Rows weigh by batch["weight"] in both terms, averaged over the rows (not normalised by the
+    weights' sum): all-ones weights give exactly the unweighted loss.
+    """
 
     def loss(params, batch):
         out = model.apply(params, batch["x"])
-        mse = jnp.mean((out[:, :n] - dq_norm.normalize(batch["dq"])) ** 2)
-        bce = optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"]).mean()
+        w = batch["weight"]
+        mse = jnp.mean(w[:, None] * (out[:, :n] - dq_norm.normalize(batch["dq"])) ** 2)
+        bce = jnp.mean(w * optax.sigmoid_binary_cross_entropy(out[:, n], batch["suction"]))
         aux = {
             "joint_angle_error": jnp.mean(jnp.abs(dq_norm.unnormalize(out[:, :n]) - batch["dq"])),
             "suction_accuracy": jnp.mean((out[:, n] > 0) == (batch["suction"] > 0.5)),

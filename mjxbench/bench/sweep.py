@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 
 from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, transitions
 from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
-from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, row_weights, seed_keys
 from mjxbench.agents.networks import MLP
 from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.learn.normalize import Normalizer
@@ -111,7 +111,8 @@ def train_mlp(steps: DemoSteps, config: SweepConfig):
     dq_norm = _stack([Normalizer.fit(steps.dq[:r]) for r in rows])
     idx = _padded(rows)
     data = {"x": jax.vmap(lambda nm, i: nm.normalize(jnp.asarray(steps.obs)[i]))(obs_norm, idx),
-            "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx]}
+            "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx],
+            "weight": jnp.asarray(row_weights(steps, config.bc.release_weight))[idx]}
     model = MLP(config.bc.hidden, n + 1)
     keys = seed_keys(range(config.seeds))
 

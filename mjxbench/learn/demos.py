@@ -70,6 +70,19 @@ class DemoSteps(NamedTuple):
         is_val = np.isin(self.episode, val_eps)
         return self.select(~is_val), self.select(is_val)
 
+    def release_frames(self) -> np.ndarray:
+        """(N,) bool: the steps whose label switches the suction off while the cup holds the panel.
+
+        The expert releases the aligned panel once per demonstration, so a cloned policy sees one
+        such row in ~110 and rarely lets go (issue 13: pickups, almost no placements); learners
+        weight these rows up. Held before the step is the previous row's `attached` (recorded
+        after that step) within the same episode; rows are contiguous per episode in step order
+        (`demo_steps`, kept by `select`), and nothing is held before an episode's first step.
+        """
+        first = np.r_[True, self.episode[1:] != self.episode[:-1]]
+        held_before = np.where(first, False, np.r_[False, self.attached[:-1] > 0.5])
+        return held_before & (self.suction < 0.5)
+
 
 def smoothed_motion(q: np.ndarray, suction_after: np.ndarray, smoothing) -> np.ndarray:
     """(T-1, n) per-step joint motion of a (T, n) joint trajectory, filtered within suction phases.
