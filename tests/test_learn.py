@@ -142,3 +142,21 @@ def test_release_weight_selects_the_release_rows_and_one_is_the_unweighted_loss(
     np.testing.assert_allclose(loss(params, batch)[0], per_row.mean(), rtol=1e-6)
     heavy = {**batch, "weight": jnp.asarray(mlp_bc.row_weights(steps, 30.0))}
     np.testing.assert_allclose(loss(params, heavy)[0], (per_row.sum() + 29 * per_row[rows].sum()) / len(per_row), rtol=1e-5)
+
+
+def test_label_target_regresses_the_stored_label_motion_and_bad_targets_are_refused():
+    from mjxbench.agents import mlp_bc
+    from mjxbench.learn.demos import demo_steps
+
+    episodes = [_suction_episode(range(2, 8), range(4, 9), 0), _suction_episode(range(1, 6), range(3, 7), 1)]
+    steps = demo_steps(episodes)
+    problem = mlp_bc.make_bc(steps, steps, mlp_bc.BCConfig(hidden=(8,), target="label"))
+    labels = np.concatenate([ep["action/ee_delta"][:-1] for ep in episodes])
+    np.testing.assert_array_equal(problem.train["dq"], labels[:, :6])
+    np.testing.assert_array_equal(problem.train["suction"], labels[:, 6] > 0)
+    assert mlp_bc.artifact_config(problem, (8,))["target"] == "label"
+    assert "target" not in mlp_bc.artifact_config(mlp_bc.make_bc(steps, steps, mlp_bc.BCConfig(hidden=(8,))), (8,))
+    with pytest.raises(ValueError, match="target='joints' must be one of"):
+        mlp_bc.BCConfig(target="joints")
+    with pytest.raises(ValueError, match="release_weight=0"):
+        mlp_bc.BCConfig(release_weight=0)

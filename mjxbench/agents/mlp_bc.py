@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -155,6 +155,10 @@ def overfit_signal(train_loss, val_loss, tolerance: float = 0.05) -> dict:
 
 
 # -- the MLP policy ------------------------------------------------------------------------------
+TARGETS = ("motion", "label")
+LABEL_MOTION = 6  # the ee_delta label's motion columns (translation, rotation); the 7th is suction
+
+
 @dataclasses.dataclass(frozen=True)
 class BCConfig:
     hidden: tuple[int, ...] = (256, 256)  # two hidden layers + output: the paper's 3 layers
@@ -169,10 +173,17 @@ class BCConfig:
     # panel is held), one per demonstration; 1 weighs every row alike. On ground the MLP picks up
     # but almost never lets go without it (issue 13).
     release_weight: float = 1.0
+    # What the network regresses: "motion", the smoothed recorded joint motion (the paper's); or
+    # "label", the stored ee_delta label's motion columns, sent as the ee_delta action (ee_delta
+    # only). Demonstrations collected with executed-action noise (ExpertConfig.carry_noise) record
+    # that noise in the motion but not in the label (issue 13: clean labels).
+    target: Literal["motion", "label"] = "motion"
 
     def __post_init__(self):
         if self.suction_weight < 0:
             raise ValueError(f"suction_weight={self.suction_weight} must be >= 0")
+        if self.target not in TARGETS:
+            raise ValueError(f"target={self.target!r} must be one of {TARGETS}")
         if not self.release_weight > 0:
             raise ValueError(f"release_weight={self.release_weight} must be > 0 (1: release rows weigh as any other)")
         if not 0 < self.val_fraction < 1:
@@ -197,26 +208,28 @@ class BCProblem(NamedTuple):
     obs_norm: Normalizer
     dq_norm: Normalizer
     n_joints: int
+    target: str  # BCConfig.target
 
     def params(self, fit_state: FitState) -> BCParams:
         return BCParams(fit_state.params, self.obs_norm, self.dq_norm)
 
 
 def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> BCProblem:
-    n = train.dq.shape[1]
-    obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(train.dq)
+    motion = (lambda s: s.dq) if config.target == "motion" else (lambda s: s.label[:, :LABEL_MOTION])  # noqa: E731
+    n = motion(train).shape[1]
+    obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(motion(train))
     model = MLP(config.hidden, n + 1)
 
     def data(steps: DemoSteps) -> dict:
         return {
             "x": jnp.asarray(obs_norm.normalize(steps.obs)),
-            "dq": jnp.asarray(steps.dq),
+            "dq": jnp.asarray(motion(steps)),
             "suction": jnp.asarray(steps.suction),
             "weight": jnp.asarray(row_weights(steps, config.release_weight)),
         }
 
     fitter = make_fit(model, bc_loss(model, n, dq_norm, config.suction_weight), obs_norm.normalize(train.obs[0]), config.fit)
-    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, n)
+    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, train.dq.shape[1], config.target)
 
 
 def row_weights(steps: DemoSteps, release_weight: float) -> np.ndarray:
@@ -269,8 +282,10 @@ def lattice_action(residual, dq, suction_on, suction_cmd, step: float, deadband:
     return jnp.where(switch, suction_action, move).astype(jnp.int32), paid
 
 
-def bc_policy(env, model: MLP, deadband: float = 0.5, image: dict | None = None) -> Policy:
+def bc_policy(env, model: MLP, deadband: float = 0.5, image: dict | None = None, target: str = "motion") -> Policy:
     """Deterministic Policy of a trained BC MLP (params: BCParams) in env's action space.
+
+    ``target`` as BCConfig.target: "label" networks output the ee_delta action's motion itself.
 
     ``image`` ({"backbone": name, "image_size": S}): the MLP also reads the backbone's features of
     ``obs["images/agent"]``; params are then {"agent": BCParams, "backbone": its variables}
@@ -280,13 +295,23 @@ def bc_policy(env, model: MLP, deadband: float = 0.5, image: dict | None = None)
         raise ValueError(f"the MLP policy acts in one of {ctl.ACTION_SPACES}, got action_space={env.action_space!r}")
     if not 0 < deadband <= 1:
         raise ValueError(f"deadband={deadband} must be in (0, 1] (a fraction of the lattice step)")
+    if target == "label" and env.action_space != ctl.EE_DELTA:
+        raise ValueError(f"an MLP trained with target='label' acts in ee_delta, got action_space={env.action_space!r}")
     n = env.n_joints
+    m = LABEL_MOTION if target == "label" else n
     read = image_input.reader(image)
 
     def predict(params, obs):
         bc, x = read(params, obs)
         out = model.apply(bc.net, bc.obs_norm.normalize(x))
-        return bc.dq_norm.unnormalize(out[:n]), out[n] > 0
+        return bc.dq_norm.unnormalize(out[:m]), out[m] > 0
+
+    if target == "label":
+        def act(params: BCParams, obs, key):
+            motion, suction_on = predict(params, obs)
+            return jnp.concatenate([jnp.clip(motion, -1.0, 1.0), jnp.where(suction_on, 1.0, -1.0)[None]])
+
+        return stateless(act)
 
     if env.action_space == ctl.EE_DELTA:
         def act(params: BCParams, obs, key):
@@ -329,16 +354,20 @@ def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`;
     ``image`` as `bc_policy` takes it (absent from the config of an agent without image features)."""
     return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
-            "action_space": action_space, "deadband": float(deadband), **image_input.config_entry(image)}
+            "action_space": action_space, "deadband": float(deadband), **image_input.config_entry(image),
+            # absent for the paper's motion target, as artifacts recorded it before labels were a target
+            **({"target": problem.target} if problem.target != "motion" else {})}
 
 
 def _build_artifact(config, env):
-    n, f = int(config["n_joints"]), int(config["inputs"])
+    target = config.get("target", "motion")
+    n = LABEL_MOTION if target == "label" else int(config["n_joints"])
+    f = int(config["inputs"])
     model = MLP(tuple(config["hidden"]), n + 1)
     vec = lambda k: jax.ShapeDtypeStruct((k,), jnp.float32)  # noqa: E731
     like = BCParams(jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, f))),
                     Normalizer(vec(f), vec(f)), Normalizer(vec(n), vec(n)))
-    return bc_policy(env, model, float(config.get("deadband", 0.5)), config.get(image_input.KEY)), like
+    return bc_policy(env, model, float(config.get("deadband", 0.5)), config.get(image_input.KEY), target), like
 
 
 register_family(Family("mlp", (ctl.EE_DELTA, ctl.JOINT_DELTA), _build_artifact, trainer="experiments/train_mlp.py",

@@ -105,6 +105,8 @@ def _sharded(fn, n_counts: int):
 
 def train_mlp(steps: DemoSteps, config: SweepConfig):
     """-> (BCParams with leading (counts, seeds) axes, the MLP): Stage I's regression per count and seed."""
+    if config.bc.target != "motion":
+        raise ValueError(f"the sweep's MLP regresses the joint motion; got --bc.target {config.bc.target!r} (use train_mlp.py)")
     rows = prefix_rows(steps, config.counts)
     n = steps.dq.shape[1]
     obs_norm = _stack([Normalizer.fit(steps.obs[:r]) for r in rows])

@@ -80,7 +80,7 @@ def main(args: Args) -> dict:
         "config": {k: v for k, v in dataclasses.asdict(args).items()
                    if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard")},
         "demos": demo_info,
-        "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": problem.n_joints + 1},
+        "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": int(problem.dq_norm.center.shape[0]) + 1},
         "artifact": recipe("mlp", artifact_cfg, args.scene),
     }
 

@@ -38,6 +38,7 @@ class DemoSteps(NamedTuple):
     placed: np.ndarray  # (N, 7)
     attached: np.ndarray  # (N,) the panel is held by the cup after the step (0/1)
     target: np.ndarray  # (N, 7) target piece pose after the step
+    label: np.ndarray  # (N, 7) the stored ee_delta label of the step: the expert's intended action, noise-free
     episode: np.ndarray  # (N,) index of the step's episode in the input list
 
     @classmethod
@@ -51,7 +52,7 @@ class DemoSteps(NamedTuple):
                    dq=0.01 * normal(rows, n_joints), suction=np.zeros(rows, np.float32),
                    action=rng.integers(0, 2 * n_joints + 3, rows).astype(np.int32),
                    phase=np.zeros(rows, np.int32), next_phase=np.zeros(rows, np.int32), grasp=pose, placed=pose,
-                   attached=np.zeros(rows, np.float32), target=pose, episode=(np.arange(rows) % episodes).astype(np.int32))
+                   attached=np.zeros(rows, np.float32), target=pose, label=np.zeros((rows, 7), np.float32), episode=(np.arange(rows) % episodes).astype(np.int32))
 
     @property
     def n_episodes(self) -> int:
@@ -157,6 +158,7 @@ def demo_steps(episodes: Sequence, smoothing=None, images: Sequence[np.ndarray] 
             placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], steps, 0),
             attached=np.asarray(ep["obs/suction"][1:, 1], np.float32),
             target=np.asarray(ep["obs/target"][1:], np.float32),
+            label=np.asarray(ep["action/ee_delta"][:-1], np.float32),
             episode=np.full(steps, i, np.int32),
         ))
     return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
