@@ -28,6 +28,11 @@ demonstration store with images and computed from the rendered view at test time
 modality given to the MLP (issue 12, modality matching; `mjxbench.learn.image_input`, shared with
 the DQN's `DQNConfig.agent_image`).
 
+With `BCConfig.target = "label"` the network regresses the stored ee_delta label's motion instead
+and sends it as the ee_delta action: with demonstrations collected under executed-action noise
+(carry noise) the recorded motion holds that noise and the label does not (results/ground_place:
+0% vs 46% placements on ground). `BCConfig.release_weight` weights the release rows.
+
 The supervised fitter (`make_fit`) is shared with the hierarchical agent's subgoal network.
 """
 
