@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 
 from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, transitions
 from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
-from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, seed_keys
+from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, row_weights, seed_keys
 from mjxbench.agents.networks import MLP
 from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.learn.normalize import Normalizer
@@ -105,13 +105,16 @@ def _sharded(fn, n_counts: int):
 
 def train_mlp(steps: DemoSteps, config: SweepConfig):
     """-> (BCParams with leading (counts, seeds) axes, the MLP): Stage I's regression per count and seed."""
+    if config.bc.target != "motion":
+        raise ValueError(f"the sweep's MLP regresses the joint motion; got --bc.target {config.bc.target!r} (use train_mlp.py)")
     rows = prefix_rows(steps, config.counts)
     n = steps.dq.shape[1]
     obs_norm = _stack([Normalizer.fit(steps.obs[:r]) for r in rows])
     dq_norm = _stack([Normalizer.fit(steps.dq[:r]) for r in rows])
     idx = _padded(rows)
     data = {"x": jax.vmap(lambda nm, i: nm.normalize(jnp.asarray(steps.obs)[i]))(obs_norm, idx),
-            "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx]}
+            "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx],
+            "weight": jnp.asarray(row_weights(steps, config.bc.release_weight))[idx]}
     model = MLP(config.bc.hidden, n + 1)
     keys = seed_keys(range(config.seeds))
 

@@ -38,6 +38,7 @@ class DemoSteps(NamedTuple):
     placed: np.ndarray  # (N, 7)
     attached: np.ndarray  # (N,) the panel is held by the cup after the step (0/1)
     target: np.ndarray  # (N, 7) target piece pose after the step
+    label: np.ndarray  # (N, 7) the stored ee_delta label of the step: the expert's intended action, noise-free
     episode: np.ndarray  # (N,) index of the step's episode in the input list
 
     @classmethod
@@ -51,7 +52,7 @@ class DemoSteps(NamedTuple):
                    dq=0.01 * normal(rows, n_joints), suction=np.zeros(rows, np.float32),
                    action=rng.integers(0, 2 * n_joints + 3, rows).astype(np.int32),
                    phase=np.zeros(rows, np.int32), next_phase=np.zeros(rows, np.int32), grasp=pose, placed=pose,
-                   attached=np.zeros(rows, np.float32), target=pose, episode=(np.arange(rows) % episodes).astype(np.int32))
+                   attached=np.zeros(rows, np.float32), target=pose, label=np.zeros((rows, 7), np.float32), episode=(np.arange(rows) % episodes).astype(np.int32))
 
     @property
     def n_episodes(self) -> int:
@@ -69,6 +70,19 @@ class DemoSteps(NamedTuple):
         _, val_eps = episode_split(self.n_episodes, val_fraction, seed)
         is_val = np.isin(self.episode, val_eps)
         return self.select(~is_val), self.select(is_val)
+
+    def release_frames(self) -> np.ndarray:
+        """(N,) bool: the steps whose label switches the suction off while the cup holds the panel.
+
+        The expert releases the aligned panel once per demonstration, so a cloned policy sees one
+        such row in ~110 and rarely lets go (issue 13: pickups, almost no placements); learners
+        weight these rows up. Held before the step is the previous row's `attached` (recorded
+        after that step) within the same episode; rows are contiguous per episode in step order
+        (`demo_steps`, kept by `select`), and nothing is held before an episode's first step.
+        """
+        first = np.r_[True, self.episode[1:] != self.episode[:-1]]
+        held_before = np.where(first, False, np.r_[False, self.attached[:-1] > 0.5])
+        return held_before & (self.suction < 0.5)
 
 
 def smoothed_motion(q: np.ndarray, suction_after: np.ndarray, smoothing) -> np.ndarray:
@@ -144,6 +158,7 @@ def demo_steps(episodes: Sequence, smoothing=None, images: Sequence[np.ndarray] 
             placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], steps, 0),
             attached=np.asarray(ep["obs/suction"][1:, 1], np.float32),
             target=np.asarray(ep["obs/target"][1:], np.float32),
+            label=np.asarray(ep["action/ee_delta"][:-1], np.float32),
             episode=np.full(steps, i, np.int32),
         ))
     return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
