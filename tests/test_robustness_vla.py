@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mjxbench.bench import robustness_vla
-from mjxbench.bench.robustness import RobustnessConfig
+from mjxbench.bench.robustness import RobustnessConfig, policy_env
 from mjxbench.envs.placements import placement_keys
 
 CHECKPOINTS = pathlib.Path(__file__).resolve().parents[1] / "checkpoints"
@@ -36,7 +36,7 @@ def test_curve_has_a_wilson_block_per_magnitude(result):
 
 
 def test_magnitude_changes_the_placements_the_head_sees():
-    env = robustness_vla.env_of(HEAD, CONFIG)
+    _, env = policy_env(HEAD, CONFIG)
     keys = placement_keys("test", CONFIG.seed, np.arange(2))
     reset = jax.jit(jax.vmap(env.reset))
     fixed, wide = (reset(keys, np.full(2, m, np.float32)) for m in (0.0, 2.0))

@@ -45,17 +45,33 @@ def episode_steps(path: pathlib.Path) -> int | None:
     return int(json.loads(expected.read_text())["max_steps"]) if expected.is_file() else None
 
 
+def policy_env(path, config: RobustnessConfig, max_steps: int | None = None):
+    """(spec, env) of the artifact at `path`: its scene ending episodes at the policy's episode
+    length (as the sweep's env does: the same policy structure then runs the sweep's compiled grid
+    program), seen as the policy observes it; env.reset(key, magnitude) scales the perturbation."""
+    spec = artifact.read_spec(path)
+    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
+                episode_steps=max_steps or episode_steps(path))
+    return spec, artifact.env_for(path, base)
+
+
+def curve_result(spec, path, steps: int, config: RobustnessConfig, outcomes: dict, timing: dict) -> dict:
+    """A curve's result from `outcomes` ({outcome: [magnitudes, rollouts]}): rate blocks per stage."""
+    return {
+        "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
+        "magnitudes": list(config.magnitudes), "eval_rollouts": config.eval_rollouts,
+        **{stage: [rate_with_ci(np.asarray(row, bool)) for row in outcomes[stage]] for stage in STAGES},
+        "peak_force": [float(np.mean(row)) for row in outcomes["peak_force"]],
+        "timing": timing,
+    }
+
+
 def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | None = None) -> dict:
     """Success of the artifact at `path` at every magnitude: {"magnitudes", stage: [rate blocks]}."""
     path = pathlib.Path(path)
-    spec = artifact.read_spec(path)
-    # The env ends episodes at the policy's episode length, as the sweep's env does: the same
-    # policy structure then runs the sweep's compiled grid program.
-    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
-                episode_steps=max_steps or episode_steps(path))
-    env = artifact.env_for(path, base)
+    spec, env = policy_env(path, config, max_steps)
     policy, params = artifact.load(path, env)
-    steps = int(base.episode_steps)
+    steps = int(env.episode_steps)
     mags = np.asarray(config.magnitudes, np.float32)
     # The params are data, one copy per magnitude (not constants of the program).
     settings = (jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a), (len(mags), *np.shape(a))), params), mags)
@@ -65,13 +81,7 @@ def curve(path, config: RobustnessConfig = RobustnessConfig(), max_steps: int | 
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
     print(f"robustness {path}: {len(config.magnitudes)} magnitudes x {config.eval_rollouts} rollouts in "
           f"{timing['wall_seconds']:.0f}s ({timing['cpu_seconds']:.0f} CPU s)", flush=True)
-    return {
-        "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
-        "magnitudes": list(config.magnitudes), "eval_rollouts": config.eval_rollouts,
-        **{stage: [rate_with_ci(np.asarray(row, bool)) for row in out[stage]] for stage in STAGES},
-        "peak_force": [float(np.mean(row)) for row in out["peak_force"]],
-        "timing": timing,
-    }
+    return curve_result(spec, path, steps, config, out, timing)
 
 
 def score(result: dict, at: float = 2.0) -> dict | None:

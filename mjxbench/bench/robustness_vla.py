@@ -33,11 +33,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from mjxbench.bench import robustness
 from mjxbench.bench.grid import CHUNK_STEPS
-from mjxbench.envs import make
 from mjxbench.envs.placements import placement_keys
 from mjxbench.eval.evaluator import STAGES, make_rollout
 from mjxbench.eval.loading import LEARNED
-from mjxbench.eval.stats import rate_with_ci
 from mjxbench.sharding import batch_sharding
 from mjxbench.policies import artifact
 from mjxbench.provenance import git_revision, package_versions, provenance, write_result_json
@@ -75,20 +73,10 @@ def heads(policies_dir: pathlib.Path, names: tuple[str, ...], scenes: tuple[str,
     return found
 
 
-def env_of(path, config: robustness.RobustnessConfig):
-    """The env the head at `path` is evaluated on: its scene at the policy's episode length, with
-    the cameras it was trained on; reset(key, magnitude) scales the perturbation."""
-    spec = artifact.read_spec(path)
-    base = make(spec.scene, action_space=spec.action_space, perturbation=config.perturbation,
-                episode_steps=robustness.episode_steps(path))
-    return artifact.env_for(path, base)
-
-
 def curve(path, config: robustness.RobustnessConfig) -> dict:
     """`robustness.curve`'s result for the VLA head at `path`: success at every magnitude."""
     path = pathlib.Path(path)
-    spec = artifact.read_spec(path)
-    env = env_of(path, config)
+    spec, env = robustness.policy_env(path, config)
     policy, params = artifact.load(path, env)
     steps, n = int(env.episode_steps), config.eval_rollouts
     n_dev = jax.local_device_count()
@@ -108,14 +96,9 @@ def curve(path, config: robustness.RobustnessConfig) -> dict:
         print(f"robustness {path} at {m:g}x: pickup {rows[-1]['pickup'].mean():.2f} place {rows[-1]['place'].mean():.2f} "
               f"({timing['magnitude_seconds'][-1]:.0f}s)", flush=True)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
-    return {
-        "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
-        "magnitudes": list(config.magnitudes), "eval_rollouts": n,
-        **{stage: [rate_with_ci(np.asarray(r[stage], bool)) for r in rows] for stage in STAGES},
-        "peak_force": [float(np.mean(r["peak_force"])) for r in rows],
-        "per_rollout": {stage: [np.asarray(r[stage]).tolist() for r in rows] for stage in STAGES},
-        "timing": timing,
-    }
+    outcomes = {k: np.stack([r[k] for r in rows]) for k in (*STAGES, "peak_force")}
+    return {**robustness.curve_result(spec, path, steps, config, outcomes, timing),
+            "per_rollout": {stage: [np.asarray(r[stage]).tolist() for r in rows] for stage in STAGES}}
 
 
 def curves(paths: dict[str, pathlib.Path], config: robustness.RobustnessConfig, vla: VLARobustnessConfig,
