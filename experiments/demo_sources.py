@@ -80,8 +80,9 @@ def main(args: Args) -> list[dict]:
     stores, chosen = matched_stores(args)
     rows = []
     for source, store in stores.items():
+        # Table 1's lattice MLP on every scene (ground's own Stage I MLP learns from ee_delta demonstrations).
         bench = benchmark.Args(eval_rollouts=args.rollouts, agents=args.agents, runs=args.runs / source,
-                               resume=args.resume)
+                               resume=args.resume, mlp_ground=benchmark.TABLE1_MLP)
         for agent, (train, run_args) in benchmark.stage1_runs(bench, args.scene, {"joint_delta": store}).items():
             result = benchmark.finished(run_args) if args.reuse else None
             result = result if result is not None else train(run_args)

@@ -192,7 +192,7 @@ def test_minimum_count_is_the_first_count_reaching_the_threshold():
 def test_stage1_runs_trains_on_given_stores_of_the_named_scene(tmp_path):
     # experiments/demo_sources.py's call: its own store, the scene's Stage I settings, no collection.
     store = tmp_path / "expert100_align_matched"
-    args = benchmark.Args(agents=("mlp", "dqn"), runs=tmp_path / "runs")
+    args = benchmark.Args(agents=("mlp", "dqn"), runs=tmp_path / "runs", mlp_ground=benchmark.TABLE1_MLP)
     runs = benchmark.stage1_runs(args, "ground", {"joint_delta": store})
     assert set(runs) == {"mlp", "dqn"}
     for _, run_args in runs.values():
@@ -200,6 +200,19 @@ def test_stage1_runs_trains_on_given_stores_of_the_named_scene(tmp_path):
         assert run_args.episode_steps == args.episode_steps_ground
     with pytest.raises(ValueError, match="ee_delta"):
         benchmark.stage1_runs(dataclasses.replace(args, agents=("mlp_ee",)), "desk", {"joint_delta": store})
+    # By default ground's MLP regresses the label of ee_delta demonstrations; desk's stays Table 1's.
+    default = dataclasses.replace(args, mlp_ground=benchmark.GROUND_MLP)
+    with pytest.raises(ValueError, match=r"rows \['dqn', 'mlp'\] need demonstrations in \['ee_delta'\]"):
+        benchmark.stage1_runs(default, "ground", {"joint_delta": store})
+    ee = tmp_path / "ground100_ee_delta"
+    ground = benchmark.stage1_runs(default, "ground", {"joint_delta": store, "ee_delta": ee})
+    mlp = ground["mlp"][1]
+    assert (mlp.demos, mlp.demo_action_space, mlp.action_space, mlp.bc) == (ee, "ee_delta", "ee_delta", benchmark.LABEL_MLP)
+    assert ground["dqn"][1].demos == store
+    desk = benchmark.stage1_runs(default, "desk", {"joint_delta": store})["mlp"][1]
+    assert (desk.action_space, desk.bc.target, desk.bc.smoothing.window) == ("joint_delta", "motion", 5)
+    with pytest.raises(ValueError, match="acts in ee_delta"):
+        benchmark.MLPRow("joint_delta", benchmark.LABEL_MLP)
 
 
 def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):

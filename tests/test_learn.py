@@ -1,6 +1,7 @@
 """mjxbench.learn: the one episode split and the one Normalizer the RL agents and the VLA heads share,
 and the committed format-1 RL artifacts (normalisers stored as .mean/.std) loading as the current format."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -126,10 +127,12 @@ def test_release_weight_selects_the_release_rows_and_one_is_the_unweighted_loss(
     ]
     steps = demo_steps(episodes)
     rows = np.flatnonzero(steps.release_frames())
-    starts = np.r_[0, np.cumsum([ep.length - 1 for ep in episodes])[:-1]]
+    starts = np.r_[0, np.cumsum([ep.length for ep in episodes])[:-1]]
     assert rows.tolist() == [starts[0] + 8, starts[3] + 5, starts[3] + 6]
     assert steps.select(steps.episode != 1).release_frames().sum() == 3  # selecting rows keeps them
 
+    steps = steps.transitions()  # the joint-motion regression's rows (no release is terminal here)
+    rows = np.flatnonzero(steps.release_frames())
     problem = mlp_bc.make_bc(steps, steps, mlp_bc.BCConfig(hidden=(8,)))
     params = problem.fitter.init(jax.random.PRNGKey(0)).params
     loss = mlp_bc.bc_loss(problem.model, problem.n_joints, problem.dq_norm, 1.0)
@@ -151,7 +154,7 @@ def test_label_target_regresses_the_stored_label_motion_and_bad_targets_are_refu
     episodes = [_suction_episode(range(2, 8), range(4, 9), 0), _suction_episode(range(1, 6), range(3, 7), 1)]
     steps = demo_steps(episodes)
     problem = mlp_bc.make_bc(steps, steps, mlp_bc.BCConfig(hidden=(8,), target="label"))
-    labels = np.concatenate([ep["action/ee_delta"][:-1] for ep in episodes])
+    labels = np.concatenate([ep["action/ee_delta"] for ep in episodes])  # every step's, the last ones too
     np.testing.assert_array_equal(problem.train["dq"], labels[:, :6])
     np.testing.assert_array_equal(problem.train["suction"], labels[:, 6] > 0)
     assert mlp_bc.artifact_config(problem, (8,))["target"] == "label"
@@ -160,3 +163,34 @@ def test_label_target_regresses_the_stored_label_motion_and_bad_targets_are_refu
         mlp_bc.BCConfig(target="joints")
     with pytest.raises(ValueError, match="release_weight=0"):
         mlp_bc.BCConfig(release_weight=0)
+
+
+def test_a_release_on_the_last_recorded_step_reaches_the_label_learner():
+    """The store has no observation after an episode's last step; that step stays a row (terminal),
+    so a demonstration releasing on it still teaches the release to the label regression, while
+    learners of transitions (joint motion, TD targets) never see its missing next state."""
+    from mjxbench.agents import mlp_bc
+    from mjxbench.learn.demos import demo_steps
+
+    # Label on at steps 2..10, off at 11, the last; the panel attached at observations 4..11.
+    last = _suction_episode(range(2, 11), range(4, 12), 0)
+    other = _suction_episode(range(2, 8), range(4, 9), 1)  # releases at step 8, mid-episode
+    steps = demo_steps([last, other])
+    t = last.length
+    assert len(steps.obs) == 2 * t and steps.terminal.tolist() == ([False] * (t - 1) + [True]) * 2
+    assert np.flatnonzero(steps.release_frames()).tolist() == [t - 1, t + 8]
+    feats = steps.obs[:t]
+    np.testing.assert_array_equal(steps.next_obs[: t - 1], feats[1:])  # a transition's next row
+    np.testing.assert_array_equal(steps.next_obs[t - 1], feats[-1])  # the terminal step repeats its own
+    assert not steps.dq[t - 1].any() and steps.next_phase[t - 1] == steps.phase[t - 1]
+
+    moves = steps.transitions()
+    assert len(moves.obs) == 2 * (t - 1) and not moves.terminal.any()
+    assert np.flatnonzero(moves.release_frames()).tolist() == [t - 1 + 8]  # only the mid-episode one
+
+    config = mlp_bc.BCConfig(hidden=(8,), release_weight=3.0)
+    label = mlp_bc.make_bc(steps, steps, dataclasses.replace(config, target="label"))
+    assert len(label.train["x"]) == 2 * t and label.train["suction"][t - 1] == 0.0
+    assert label.train["weight"][t - 1] == 3.0  # the last-step release, weighted as any release
+    motion = mlp_bc.make_bc(steps, steps, config)
+    assert len(motion.train["x"]) == 2 * (t - 1) and float(np.asarray(motion.train["weight"]).sum()) == 2 * (t - 1) + 2

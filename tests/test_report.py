@@ -98,6 +98,10 @@ def test_table1_exact_rows(files):
         "| dqn | 10.0% [4.3, 21.4] | — | — | — |",
         "| vla-flow (50 demos) | 90.0% [78.6, 95.7] | — | — | — |",
     ]
+    # Stage I on another scene: the same columns, then place and align (the ground rows' point).
+    wide = table1([load_result(files[0])], ("place", "align")).splitlines()
+    assert wide[0].endswith("| Overfit | Place (perturbed) | Align (perturbed) |") and wide[1] == "|---" * 7 + "|"
+    assert wide[2] == "| mlp | 72.0% [58.3, 82.5] | 96.0% [86.5, 98.9] | 0.041 | yes | 44.0% [31.1, 57.7] | 20.0% [11.2, 33.0] |"
 
 
 def test_table2_exact_rows(files):

@@ -316,7 +316,7 @@ def test_dqn_with_agent_image_features(store, episodes, tmp_path):
         dqn.make_trainer(jenv, config, seen, seen)  # online envs without the agent view
     vision_env = image_input.image_env(image_input.config_entry(image), jenv)
     trainer = dqn.make_trainer(vision_env, config, seen, seen, features=image_input.bound_reader(image))
-    assert trainer.encoder.size == f + 1280 and trainer.demo["inputs"].shape == (len(seen.obs), 1, f + 1280)
+    assert trainer.encoder.size == f + 1280 and trainer.demo["inputs"].shape == (len(seen.transitions().obs), 1, f + 1280)
     state = trainer.init(jax.random.PRNGKey(0), 1.0)
     state, metrics = jax.jit(trainer.online)(state, trainer.demo, trainer.val)
     stored = state.buffer.experience["inputs"].reshape(-1, f + 1280)[: config.num_envs * config.steps_per_chunk]

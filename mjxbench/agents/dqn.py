@@ -143,8 +143,10 @@ def demo_distance(env, steps: DemoSteps) -> np.ndarray:
     on the recorded observations.
 
     The episodes record whether the panel is held and where the target is after each step, so
-    this holds for perturbed targets too; `test_agents` checks it against the env's D.
+    this holds for perturbed targets too; `test_agents` checks it against the env's D. Rows of its
+    `transitions()` (a terminal step has no recorded state after it).
     """
+    steps = steps.transitions()
     obj = object_pose(steps.next_obs, steps.q.shape[1])
     distance = success.shaped_distance(steps.next_ee[:, :3], obj[:, :3], obj[:, 3:], steps.target[:, :3],
                                        steps.attached > 0.5, env.task.piece.size)
@@ -264,6 +266,7 @@ def make_trainer(env, config: DQNConfig, train: DemoSteps, val: DemoSteps, encod
     (with image features: `image_input.bound_reader`, and `env` rendering the agent view)."""
     if env.action_space != ctl.JOINT_DELTA:
         raise ValueError(f"DQN acts in joint_delta; build the env with action_space='joint_delta' (got {env.action_space!r})")
+    train, val = train.transitions(), val.transitions()  # TD targets need the next observation
     if config.online_iterations:
         online_size = jax.eval_shape(features, jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs).shape
         if online_size != train.obs.shape[1:]:

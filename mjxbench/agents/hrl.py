@@ -122,7 +122,8 @@ class HRLAgent(NamedTuple):
 
 
 def make_hrl(env, config: HRLConfig, dqn_config: DQNConfig, train: DemoSteps, val: DemoSteps, seed: int = 0) -> HRLAgent:
-    """Fit the high level on the demonstrations, then build the two-head Q trainer on top of it."""
+    """Fit the high level on the demonstrations' transitions, then build the two-head Q trainer on top of it."""
+    train, val = train.transitions(), val.transitions()
     fitter, tr, va, obs_norm, goal_norm = make_subgoal_fit(train, val, config)
     state, history = fit_seeds(fitter, tr, va, [seed])
     consts = HRLConsts(obs_norm, jax.tree_util.tree_map(lambda a: a[0], state.params), goal_norm)

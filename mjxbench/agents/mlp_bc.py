@@ -220,6 +220,10 @@ class BCProblem(NamedTuple):
 
 
 def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> BCProblem:
+    """The label target learns every step, the terminal ones too (often the release); the joint
+    motion needs the next observation, so the motion target learns the transitions."""
+    if config.target == "motion":
+        train, val = train.transitions(), val.transitions()
     motion = (lambda s: s.dq) if config.target == "motion" else (lambda s: s.label[:, :LABEL_MOTION])  # noqa: E731
     n = motion(train).shape[1]
     obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(motion(train))

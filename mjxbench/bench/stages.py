@@ -60,9 +60,10 @@ def run(args, name: str, main, run_args) -> dict:
     return result
 
 
-# The stage Stage I's (and the sweep's) demonstrations must reach, per scene (default align). The joint_delta expert
-# lifts the ground panel in 16 of 16 test placements but inserts it in none (0 of 400 collection
-# attempts aligned: the 0.1 rad lattice), so ground's demonstrations are the ones that pick up.
+# The stage Stage I's (and the sweep's) joint_delta demonstrations must reach, per scene (default align). The
+# joint_delta expert lifts the ground panel in 16 of 16 test placements but inserts it in none (0 of 400
+# collection attempts aligned: the 0.1 rad lattice), so ground's are the ones that pick up. ee_delta
+# demonstrations align (the ee_delta expert inserts the ground panel).
 RL_DEMO_REQUIRE = {"ground": "pickup"}
 
 
@@ -87,8 +88,8 @@ def stage1_store(args, scene: str, action_space: str) -> pathlib.Path:
     image store (its first --n-demos-<scene>), which saves CI a collection program of its own."""
     if args.quick and action_space == "ee_delta":
         return collect(args, scene, stage2_demos(args, scene), action_space, images=True)
-    require = args.rl_demo_require or RL_DEMO_REQUIRE.get(scene, "align")
-    return collect(args, scene, args.n_demos, action_space, require=require)
+    lattice = RL_DEMO_REQUIRE.get(scene, "align") if action_space == "joint_delta" else "align"
+    return collect(args, scene, args.n_demos, action_space, require=args.rl_demo_require or lattice)
 
 
 def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:

@@ -226,13 +226,13 @@ def run(env, episodes: Sequence, config: SweepConfig) -> dict:
         # The policies as their artifacts build them (the same identity): a shipped policy's
         # robustness curve then runs the grid program this one traced.
         if learner == "mlp":
-            steps = demo_steps(episodes, config.bc.smoothing)
+            steps = demo_steps(episodes, config.bc.smoothing).transitions()  # the joint-motion regression's rows
             params, _ = train_mlp(steps, config)
             policy, _ = artifact.build("mlp", {"hidden": list(config.bc.hidden), "inputs": int(steps.obs.shape[1]),
                                                "n_joints": int(steps.dq.shape[1]), "action_space": env.action_space,
                                                "deadband": DEADBAND}, env)
         else:
-            params, trainer = train_dqn(env, demo_steps(episodes), config)
+            params, trainer = train_dqn(env, demo_steps(episodes).transitions(), config)
             policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, config.dqn), env)
         jax.block_until_ready(params)
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}

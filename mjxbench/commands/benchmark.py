@@ -31,6 +31,29 @@ from mjxbench.provenance import write_result_json
 from mjxbench.vla.train import TrainConfig
 
 VARIANTS = ("pi0", "pi05", "openvla")
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPRow:
+    """A Stage I MLP row: the action space of its demonstrations (and the one it acts in) and how it learns."""
+
+    action_space: Literal["joint_delta", "ee_delta"] = "joint_delta"
+    bc: BCConfig = BCConfig()
+
+    def __post_init__(self):
+        if self.bc.target == "label" and self.action_space != "ee_delta":
+            raise ValueError(f"an MLP row with bc.target='label' acts in ee_delta, got action_space={self.action_space!r}")
+
+
+# Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
+# blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
+# demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
+TABLE1_MLP = MLPRow("joint_delta", BCConfig(smoothing=SmoothingConfig(window=5, passes=1)))
+# Ground: the joint_delta expert never inserts the panel (RL_DEMO_REQUIRE), and the lattice MLP on
+# its pickup demonstrations places on 0-5%; regressing the ee_delta label of ee_delta
+# demonstrations with a third layer and 6000 steps places (results/ground_place/).
+LABEL_MLP = BCConfig(target="label", hidden=(256, 256, 256), fit=FitConfig(steps=6000))
+GROUND_MLP = MLPRow("ee_delta", LABEL_MLP)
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
 EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows: reported, not shipped
 
@@ -62,6 +85,9 @@ class Args:
     # on the way to the frame (issue 13; mjxbench.demos.expert.ExpertConfig.carry_noise).
     demo_expert: ExpertConfig = collect_demos.Args().expert
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
+    mlp: MLPRow = TABLE1_MLP  # the Stage I MLP on desk (Table 1, the paper's protocol) and on scenes but ground
+    mlp_ground: MLPRow = GROUND_MLP  # the Stage I MLP on ground
+    mlp_ee: BCConfig = BCConfig()  # Table 1's extra row (desk, ee_delta demonstrations, acting through IK)
     # Stage I keeps demonstrations reaching this stage; None: RL_DEMO_REQUIRE's per scene.
     rl_demo_require: Literal["pickup", "place", "align"] | None = None
     resume: bool = False  # continue killed trainer runs
@@ -112,24 +138,22 @@ def stage1_runs(args: Args, scene: str, stores: dict[str, pathlib.Path] | None =
     steps = args.episode_steps_desk if scene == "desk" else args.episode_steps_ground
     common = dict(scene=scene, eval_rollouts=args.eval_rollouts, resume=args.resume, tensorboard=False,
                   episode_steps=steps)
+    row = args.mlp_ground if scene == "ground" else args.mlp
     # The demonstrations each row learns from, collected (or reused) only if a row needs them.
-    spaces = {name: "ee_delta" if name == "mlp_ee" else "joint_delta" for name in names}
+    spaces = {name: {"mlp_ee": "ee_delta", "mlp": row.action_space}.get(name, "joint_delta") for name in names}
     stores = stores or {space: stage1_store(args, scene, space) for space in sorted(set(spaces.values()))}
     missing = set(spaces.values()) - set(stores)
     if missing:
         raise ValueError(f"rows {sorted(names)} need demonstrations in {sorted(missing)}; stores holds {sorted(stores)}")
     lattice, ee = stores.get("joint_delta"), stores.get("ee_delta")
-    # Lattice demonstrations move one joint 0.1 rad per step; the paper's 25 x 2 moving average
-    # blurs that into a few hundredths of a radian spread over every joint in use (desk, 100
-    # demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
-    mlp = train_mlp.Args(**common, demos=lattice, demo_action_space="joint_delta", action_space="joint_delta",
-                         bc=BCConfig(smoothing=SmoothingConfig(window=5, passes=1)), out=args.runs / f"{scene}_mlp")
+    mlp = train_mlp.Args(**common, demos=stores.get(row.action_space), demo_action_space=row.action_space,
+                         action_space=row.action_space, bc=row.bc, out=args.runs / f"{scene}_mlp")
     dqn = train_dqn.Args(**common, demos=lattice, agent="dqn", out=args.runs / f"{scene}_dqn")
     runs = {"mlp": (train_mlp.main, mlp), "dqn": (train_dqn.main, dqn),
             "hrl": (train_dqn.main, dataclasses.replace(dqn, agent="hrl", out=args.runs / f"{scene}_hrl")),
-            # The extra row: ee_delta demonstrations, BCConfig's own smoothing (right for them), acting through IK.
+            # The extra row: ee_delta demonstrations, acting through IK (--mlp-ee: its BC config).
             "mlp_ee": (train_mlp.main, dataclasses.replace(mlp, demos=ee, demo_action_space="ee_delta",
-                                                           action_space="ee_delta", bc=BCConfig(),
+                                                           action_space="ee_delta", bc=args.mlp_ee,
                                                            out=args.runs / f"{scene}_mlp_ee"))}
     if args.quick:
         short = {train_mlp.Args: lambda a: dataclasses.replace(a, bc=dataclasses.replace(a.bc, fit=FitConfig(steps=200, steps_per_chunk=100))),

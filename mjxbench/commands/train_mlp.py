@@ -66,9 +66,9 @@ def main(args: Args) -> dict:
                      else (None, None))
     steps = demo_steps(episodes, args.bc.smoothing, images)
     train, val = steps.split(args.bc.val_fraction, args.demo_seed)
-    print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(train.dq)} training / "
-          f"{len(val.dq)} validation steps")
     problem = make_bc(train, val, args.bc)
+    print(f"[{args.scene}] {demo_info['count']} demonstrations ({demo_info['source']}): {len(problem.train['dq'])} "
+          f"training / {len(problem.val['dq'])} validation steps")
     action_space = args.action_space or demo_info["action_space"]
     artifact_cfg = artifact_config(problem, args.bc.hidden, action_space, args.deadband, image)
     state = jax.jit(jax.vmap(problem.fitter.init))(seed_keys(range(args.seeds)))
@@ -97,8 +97,9 @@ def main(args: Args) -> dict:
     train_seconds = time.perf_counter() - t_train
     curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
     overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
+    error_name = "joint-angle error (rad/step)" if args.bc.target == "motion" else "label motion error (action units)"
     plot_history(history, args.out / "curves.png",
-                      {"loss": ["train_loss", "val_loss"], "joint-angle error (rad/step)": ["train_joint_angle_error", "val_joint_angle_error"],
+                      {"loss": ["train_loss", "val_loss"], error_name: ["train_joint_angle_error", "val_joint_angle_error"],
                        "suction accuracy": ["train_suction_accuracy", "val_suction_accuracy"]},
                       title=f"MLP on {args.scene} ({args.seeds} seed(s))")
 
@@ -125,7 +126,9 @@ def main(args: Args) -> dict:
         n_demos=demo_info["count"],
         pickup_fixed=fixed["pickup"],
         fixed=fixed,
-        joint_angle_error=float(curve("val_joint_angle_error")[-1].mean()),
+        # A label network's error is in ee_delta action units, not radians: Table 1's column stays empty.
+        **({"joint_angle_error": float(curve("val_joint_angle_error")[-1].mean())} if args.bc.target == "motion"
+           else {"joint_angle_error": None, "label_error": float(curve("val_joint_angle_error")[-1].mean())}),
         overfit=overfit["overfit"],
         overfit_detail=overfit,
         demos=demo_info,

@@ -104,9 +104,11 @@ def load_result(path: str | os.PathLike) -> Result:
     return result
 
 
-def table1(results: Sequence[Result]) -> str:
-    """Paper Table 1 (MLP vs DQN), one row per result, in the order given."""
-    rows = [TABLE1_HEADER, "|---|---|---|---|---|"]
+def table1(results: Sequence[Result], stages: Sequence[str] = ()) -> str:
+    """Paper Table 1 (MLP vs DQN), one row per result, in the order given; `stages` (of place, align)
+    add their perturbed-placement rates as columns (the paper's Stage I reports pickup only)."""
+    rows = [TABLE1_HEADER + "".join(f" {s.capitalize()} (perturbed) |" for s in stages),
+            "|---|---|---|---|---|" + "---|" * len(stages)]
     for r in results:
         err = r.data.get("joint_angle_error")
         if err is not None and (isinstance(err, bool) or not isinstance(err, (int, float))):
@@ -120,6 +122,7 @@ def table1(results: Sequence[Result]) -> str:
             _fmt_rate(r.optional_rate("pickup_fixed")),
             MISSING if err is None else f"{err:.3f}",
             MISSING if overfit is None else ("yes" if overfit else "no"),
+            *(_fmt_rate(r.rate(s, "a Stage I table's columns")) for s in stages),
         ]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
@@ -314,14 +317,14 @@ EXTRA_SECTIONS = (("Sample efficiency ({stem})", "sweep/*.md"), ("Robustness", "
 
 def directory_tables(root: str | os.PathLike) -> str:
     """The markdown tables of a results directory: Table 1 from table1/*.json, Table 2 from
-    table2/*.json, and Table 1's columns for the Stage I agents on another scene from
+    table2/*.json, and Table 1's columns with place and align for the Stage I agents on another scene from
     table1_<scene>/*.json (the paper's Table 1 is desk only, so those have no paper rows)."""
     root = pathlib.Path(root)
     others = sorted(p.name for p in root.glob("table1_*") if p.is_dir())
     sections = [("table1", "Table 1: MLP vs DQN (Stage I, desk)", table1, PAPER_TABLE1),
                 ("table2", "Table 2: VLA models (Stage II)", table2, PAPER_TABLE2),
-                *((d, f"Stage I agents on {d.removeprefix('table1_')} (Table 1's columns; not in the paper)", table1, None)
-                  for d in others)]
+                *((d, f"Stage I agents on {d.removeprefix('table1_')} (Table 1's columns, place and align; not in the paper)",
+                   lambda rs: table1(rs, ("place", "align")), None) for d in others)]
     results = {d: [load_result(p) for p in sorted(root.glob(f"{d}/*.json"))] for d, *_ in sections}
     everything = [r for rs in results.values() for r in rs]
     parts = [tolerance_header(everything), _interval_note(everything)] if everything else []
@@ -470,7 +473,9 @@ def print_training_summary(title: str, result: Mapping[str, Any], loss_name: str
     print(f"  pickup {format_rate(result['pickup'])}  place {format_rate(result['place'])}  align {format_rate(result['align'])}"
           f"{baseline}")
     print(f"  fixed placement: pickup {format_rate(fixed['pickup'])}  place {format_rate(fixed['place'])}  align {format_rate(fixed['align'])}")
-    print(f"  joint-angle error {result['joint_angle_error']:.4f} rad/step (held-out, one step), overfit: "
+    error = (f"joint-angle error {result['joint_angle_error']:.4f} rad/step" if result.get("joint_angle_error") is not None
+             else f"label error {result['label_error']:.4f} (ee_delta action units)")
+    print(f"  {error} (held-out, one step), overfit: "
           f"{'yes' if overfit['overfit'] else 'no'} ({loss_name} train {overfit['final_train_loss']:.3g}, "
           f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
     print(f"  trained in {result['train_seconds']:.0f}s, total {result['wall_seconds']:.0f}s; wrote {paths['result']} and {paths['curves']}")

@@ -14,7 +14,14 @@ from mjxbench.learn.features import SUCTION_COLUMN, episode_features, feature_si
 from mjxbench.learn.splits import episode_split
 
 class DemoSteps(NamedTuple):
-    """Every step t < T-1 of a list of demonstrations, concatenated (numpy, N rows).
+    """Every step t < T of a list of demonstrations, concatenated (numpy, N rows).
+
+    A store records the observations before each step, not the one after an episode's last step,
+    so that step (`terminal`) has no next observation: its `next_obs`, `next_ee`, `next_phase`,
+    `attached`, `target` and `dq` repeat the step's own observation (zero motion). Learners of
+    transitions (the DQN's TD targets, the joint-motion regression) take `transitions()`; the
+    label regression keeps the terminal rows, whose labels are often the release (36 of 96
+    ground ee_delta demonstrations switch the suction off on their last step).
 
     `dq` is the demonstrated joint motion q_{t+1} - q_t after the paper's filter (see
     `smoothed_motion`): the regression target of joint-space policies and the reference of the
@@ -40,6 +47,7 @@ class DemoSteps(NamedTuple):
     target: np.ndarray  # (N, 7) target piece pose after the step
     label: np.ndarray  # (N, 7) the stored ee_delta label of the step: the expert's intended action, noise-free
     episode: np.ndarray  # (N,) index of the step's episode in the input list
+    terminal: np.ndarray  # (N,) bool: the episode's last recorded step (no next observation stored)
 
     @classmethod
     def synthetic(cls, n_joints: int, rows: int, episodes: int = 2, seed: int = 0) -> DemoSteps:
@@ -52,7 +60,8 @@ class DemoSteps(NamedTuple):
                    dq=0.01 * normal(rows, n_joints), suction=np.zeros(rows, np.float32),
                    action=rng.integers(0, 2 * n_joints + 3, rows).astype(np.int32),
                    phase=np.zeros(rows, np.int32), next_phase=np.zeros(rows, np.int32), grasp=pose, placed=pose,
-                   attached=np.zeros(rows, np.float32), target=pose, label=np.zeros((rows, 7), np.float32), episode=(np.arange(rows) % episodes).astype(np.int32))
+                   attached=np.zeros(rows, np.float32), target=pose, label=np.zeros((rows, 7), np.float32), episode=(np.arange(rows) % episodes).astype(np.int32),
+                   terminal=np.zeros(rows, bool))
 
     @property
     def n_episodes(self) -> int:
@@ -60,6 +69,10 @@ class DemoSteps(NamedTuple):
 
     def select(self, mask) -> DemoSteps:
         return DemoSteps(*(np.asarray(a)[mask] for a in self))
+
+    def transitions(self) -> DemoSteps:
+        """The rows with a recorded next observation (all but each episode's terminal step)."""
+        return self.select(~self.terminal)
 
     def split(self, val_fraction: float, seed: int) -> tuple[DemoSteps, DemoSteps]:
         """(train, validation) by whole episodes (mjxbench.learn.splits); the RL learners need both."""
@@ -142,24 +155,26 @@ def demo_steps(episodes: Sequence, smoothing=None, images: Sequence[np.ndarray] 
         phase = (np.cumsum(cmd) > 0).astype(np.int32)
         first_on = int(np.argmax(phase)) if phase.any() else t - 1
         ee = np.asarray(ep["obs/ee"], np.float32)
-        steps = t - 1
+        after = lambda x: np.concatenate([x[1:], x[-1:]])  # noqa: E731  (the terminal step repeats its own)
+        motion = smoothed_motion(q, suction_after, smoothing).astype(np.float32)
         parts.append(DemoSteps(
-            obs=feats[:-1],
-            next_obs=feats[1:],
-            ee=ee[:-1],
-            next_ee=ee[1:],
-            q=q[:-1].astype(np.float32),
-            dq=smoothed_motion(q, suction_after, smoothing).astype(np.float32),
-            suction=suction_after[:-1].astype(np.float32),
-            action=np.asarray(ep["action/joint_delta"][:-1], np.int32),
-            phase=phase[:-1],
-            next_phase=phase[1:],
-            grasp=np.repeat(ee[first_on][None], steps, 0),
-            placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], steps, 0),
-            attached=np.asarray(ep["obs/suction"][1:, 1], np.float32),
-            target=np.asarray(ep["obs/target"][1:], np.float32),
-            label=np.asarray(ep["action/ee_delta"][:-1], np.float32),
-            episode=np.full(steps, i, np.int32),
+            obs=feats,
+            next_obs=after(feats),
+            ee=ee,
+            next_ee=after(ee),
+            q=q.astype(np.float32),
+            dq=np.concatenate([motion, np.zeros((1, n), np.float32)]),
+            suction=suction_after.astype(np.float32),
+            action=np.asarray(ep["action/joint_delta"], np.int32),
+            phase=phase,
+            next_phase=after(phase),
+            grasp=np.repeat(ee[first_on][None], t, 0),
+            placed=np.repeat(np.asarray(ep["obs/object"][-1], np.float32)[None], t, 0),
+            attached=after(np.asarray(ep["obs/suction"][:, 1], np.float32)),
+            target=after(np.asarray(ep["obs/target"], np.float32)),
+            label=np.asarray(ep["action/ee_delta"], np.float32),
+            episode=np.full(t, i, np.int32),
+            terminal=np.arange(t) == t - 1,
         ))
     return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
 
