@@ -102,6 +102,8 @@ def test_table1_exact_rows(files):
     wide = table1([load_result(files[0])], ("place", "align")).splitlines()
     assert wide[0].endswith("| Overfit | Place (perturbed) | Align (perturbed) |") and wide[1] == "|---" * 7 + "|"
     assert wide[2] == "| mlp | 72.0% [58.3, 82.5] | 96.0% [86.5, 98.9] | 0.041 | yes | 44.0% [31.1, 57.7] | 20.0% [11.2, 33.0] |"
+    label = dict(MLP, action_space="ee_delta", joint_angle_error=None, config={"bc": {"target": "label"}})
+    assert load_result(write_result_json(files[0].parent / "label.json", label)).label == "mlp (acting in ee_delta, label target)"
 
 
 def test_table2_exact_rows(files):

@@ -82,6 +82,9 @@ class Result:
         details = [f"{self.data['n_demos']} demos"] if self.data.get("n_demos") is not None else []
         if self.data.get("action_space") is not None:
             details.append(f"acting in {self.data['action_space']}")
+        config = self.data.get("config")
+        if isinstance(config, dict) and isinstance(config.get("bc"), dict) and config["bc"].get("target") == "label":
+            details.append("label target")  # the MLP regressing the ee_delta label, not the joint motion
         return str(self.data["policy"]) + (f" ({', '.join(details)})" if details else "")
 
 
