@@ -9,13 +9,13 @@
 Stage 1, per scene of --rl-scenes: --n-demos scripted-expert demonstrations driven in joint_delta
 (the demonstration placement stream), then on the SAME demonstrations the MLP (regression, acting
 on the joint lattice), the DQN and the hierarchical agent, each evaluated on the same --eval-rollouts
-perturbed test placements and the fixed placement. Desk is Table 1 as the paper ran it, with one
-extra, labelled row: the MLP on ee_delta demonstrations acting through IK (mlp_ee, desk only;
---mlp-ee: its BC config); the other scenes get their own table with Table 1's columns, place and
-align. Ground's DQN and HRL learn from joint_delta demonstrations that pick up (the joint_delta
-expert never inserts the ground panel, RL_DEMO_REQUIRE); ground's MLP (--mlp-ground) from ee_delta
-demonstrations that align, regressing their ee_delta label (3 x 256, 6000 steps), the learner that
-places there (results/ground_place/); --mlp is the desk row's (the paper's). Stage 2: the three VLA variants per
+perturbed test placements and the fixed placement. Desk is Table 1 as the paper ran it (--mlp: its
+MLP), with one extra, labelled row: the MLP on ee_delta demonstrations regressing their ee_delta
+label, acting in ee_delta (mlp_ee, desk only; --mlp-ee). The other scenes get their own table with
+Table 1's columns, place and align. Ground's DQN and HRL learn from joint_delta demonstrations that
+pick up (the joint_delta expert never inserts the ground panel, RL_DEMO_REQUIRE); ground's MLP
+(--mlp-ground) from ee_delta demonstrations that align, regressing their label (3 x 256, 6000
+steps: the learner that places there, results/ground_place/). Stage 2: the three VLA variants per
 scene of --scenes through experiments/finetune_flow_head.py, on one demonstration store with
 images per scene (--n-demos-desk / --n-demos-ground). Every trainer's own main runs with its own
 defaults except what is set here; each writes its run under <runs>/, and its result JSON (config,

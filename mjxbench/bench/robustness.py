@@ -119,3 +119,43 @@ def table(curves: dict[str, dict]) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n(pickup % / place %; intervals in the JSON)"
 
+
+
+@dataclasses.dataclass(frozen=True)
+class RowsArgs:
+    """python -m mjxbench.bench.robustness --rows ground_mlp: re-evaluate shipped RL policies' rows in an
+    existing <out>/robustness.json (its magnitudes, placements, seed) and redraw robustness.{md,png},
+    the other rows kept (a retrained policy without rerunning the whole stage)."""
+
+    rows: tuple[str, ...]  # directory names under --policies, already rows of <out>/robustness.json
+    out: pathlib.Path = pathlib.Path("results/robustness")
+    policies: pathlib.Path = pathlib.Path("checkpoints")
+
+
+def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
+    import os
+
+    from mjxbench.bench import robustness_vla
+    from mjxbench.provenance import provenance, write_result_json
+
+    summary = json.loads((args.out / "robustness.json").read_text())
+    config = RobustnessConfig(**{**summary["config"], "magnitudes": tuple(summary["config"]["magnitudes"])})
+    vla = summary["vla"]["policies"]
+    unknown = [n for n in args.rows if n not in summary["policies"] or n in vla or n in summary.get("ablation", {})]
+    if unknown:
+        raise ValueError(f"--rows {unknown} are not shipped RL rows of {args.out / 'robustness.json'} "
+                         f"(its rows: {summary['policies']}); run --stage robustness for new ones")
+    written = []
+    for name in args.rows:
+        machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
+        payload = {**curve(args.policies / name, config), "machine": machine, **provenance(config)}
+        written.append(write_result_json(args.out / f"{name}.json", payload))
+    heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in vla}
+    return written + robustness_vla.add_rows(args.out, heads, summary["vla"])
+
+
+if __name__ == "__main__":
+    import tyro
+
+    for path in rerun_rows(tyro.cli(RowsArgs)):
+        print(f"wrote {path}")

@@ -51,7 +51,9 @@ class MLPRow:
 TABLE1_MLP = MLPRow("joint_delta", BCConfig(smoothing=SmoothingConfig(window=5, passes=1)))
 # Ground: the joint_delta expert never inserts the panel (RL_DEMO_REQUIRE), and the lattice MLP on
 # its pickup demonstrations places on 0-5%; regressing the ee_delta label of ee_delta
-# demonstrations with a third layer and 6000 steps places (results/ground_place/).
+# demonstrations with a third layer and 6000 steps places (results/ground_place/). On desk's 100
+# ee_delta demonstrations (mlp_ee) it gives 100 / 94 / 94% against the joint-motion MLP's 72 / 0 / 0%
+# (50 test placements each).
 LABEL_MLP = BCConfig(target="label", hidden=(256, 256, 256), fit=FitConfig(steps=6000))
 GROUND_MLP = MLPRow("ee_delta", LABEL_MLP)
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
@@ -87,7 +89,7 @@ class Args:
     agents: tuple[str, ...] = ("mlp", "dqn", "hrl", "mlp_ee")  # Stage I rows (mlp_ee: desk only)
     mlp: MLPRow = TABLE1_MLP  # the Stage I MLP on desk (Table 1, the paper's protocol) and on scenes but ground
     mlp_ground: MLPRow = GROUND_MLP  # the Stage I MLP on ground
-    mlp_ee: BCConfig = BCConfig()  # Table 1's extra row (desk, ee_delta demonstrations, acting through IK)
+    mlp_ee: BCConfig = LABEL_MLP  # Table 1's extra row (desk, ee_delta demonstrations, acting in ee_delta)
     # Stage I keeps demonstrations reaching this stage; None: RL_DEMO_REQUIRE's per scene.
     rl_demo_require: Literal["pickup", "place", "align"] | None = None
     resume: bool = False  # continue killed trainer runs
