@@ -215,6 +215,15 @@ def test_stage1_runs_trains_on_given_stores_of_the_named_scene(tmp_path):
         benchmark.MLPRow("joint_delta", benchmark.LABEL_MLP)
 
 
+def test_stage3_reads_the_sweep_only_for_the_sweeps_lattice_learners(tmp_path):
+    (tmp_path / "sweep").mkdir()
+    entry = {"count": 10, "ci": [10, 10]}
+    (tmp_path / "sweep" / "ground.json").write_text(json.dumps({"learners": {"mlp": {"min_demos": {"pickup_80": entry}}}}))
+    row = lambda space: {"name": "ground_mlp", "data": {"scene": "ground", "action_space": space}}  # noqa: E731
+    assert compare.row_sweep_minimum(tmp_path, row("joint_delta")) == entry
+    assert compare.row_sweep_minimum(tmp_path, row("ee_delta")) is None  # the label MLP: not the sweep's learner
+
+
 def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):
     for table, name, scene in (("table1", "desk_dqn", "desk"), ("table1_ground", "ground_mlp", "ground"),
                                ("table2", "ground_pi05", "ground")):

@@ -104,6 +104,15 @@ def sweep_minimum(root: pathlib.Path, scene: str, learner: str) -> dict | None:
     return learners.get(learner, {}).get("min_demos", {}).get("pickup_80")
 
 
+def row_sweep_minimum(root: pathlib.Path, row: dict) -> dict | None:
+    """The sweep's fewest demonstrations to 80% pickup for the row's learner. The sweep's learners act
+    on the joint lattice, so a row acting otherwise (the ee_delta label MLP) is another learner: None."""
+    d = row["data"]
+    if d.get("action_space") != "joint_delta":
+        return None
+    return sweep_minimum(root, d["scene"], row["name"].split("_", 1)[1])
+
+
 def robustness_at_2x(root: pathlib.Path, name: str) -> dict | None:
     path = root / "robustness" / f"{name}.json"
     if not path.is_file():
@@ -126,7 +135,7 @@ def compare(root: pathlib.Path, checkpoints: pathlib.Path) -> dict:
                 "artifact": None if path is None else str(path),
                 **{stage: d[stage] for stage in STAGES},
                 "n_demos": d.get("n_demos"),
-                "min_demos_pickup_80": sweep_minimum(root, scene, row["name"].split("_", 1)[1]),
+                "min_demos_pickup_80": row_sweep_minimum(root, row),
                 "train_seconds": d.get("train_seconds"),
                 "parameters": None if path is None else parameter_count(path),
                 "latency": None if path is None else latency(path),
