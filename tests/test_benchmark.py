@@ -231,3 +231,15 @@ def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):
         (tmp_path / table / f"{name}.json").write_text(json.dumps({"scene": scene}))
     rows = {(r["family"], r["name"]) for r in compare.load_rows(tmp_path)}
     assert rows == {("RL", "desk_dqn"), ("RL", "ground_mlp"), ("VLA", "ground_pi05")}
+
+
+def test_committed_stage3_picks_are_shipped_so_a_fresh_clone_finds_their_artifacts():
+    root = Path(__file__).resolve().parents[1]
+    picks = json.loads((root / "results" / "stage3" / "comparison.json").read_text())["scenes"]
+    for scene, families in picks.items():
+        for family, entry in families.items():
+            # A fresh clone has no runs/: the row's recorded run artifact is missing there.
+            row = {"name": entry["name"], "data": {"artifact": str(root / "runs" / "absent" / entry["name"])}}
+            assert compare.artifact_dir(row, root / "checkpoints") == root / "checkpoints" / entry["name"], (
+                f"{scene} {family} pick {entry['name']} is not shipped in checkpoints/: "
+                f"experiments/ship_policy.py ARTIFACT --result {entry['result_file']} --name {entry['name']}")
