@@ -57,10 +57,10 @@ def test_heads_refuse_a_missing_or_non_vla_policy():
     assert robustness_vla.heads(CHECKPOINTS, ("desk_pi0", "ground_pi05"), scenes=("desk",)) == {"desk_pi0": HEAD}
 
 
-def test_rerun_rows_refuses_what_is_not_a_shipped_rl_row_of_the_summary():
+def test_rerun_rows_refuses_what_is_not_a_shipped_rl_policy():
     from mjxbench.bench import robustness
 
     committed = pathlib.Path(__file__).resolve().parents[1] / "results" / "robustness"
-    for row in ("desk_pi0", "desk_dqn_noise_on", "ground_mlp9"):  # a VLA head, an ablation arm, not a row
-        with pytest.raises(ValueError, match=rf"--rows \['{row}'\] are not shipped RL rows"):
+    for row in ("desk_pi0", "desk_dqn_noise_on", "ground_mlp9"):  # a VLA head, an ablation arm, not shipped
+        with pytest.raises(ValueError, match=rf"--rows \['{row}'\] are not shipped RL policies"):
             robustness.rerun_rows(robustness.RowsArgs(rows=(row,), out=committed, policies=CHECKPOINTS))

@@ -123,11 +123,11 @@ def table(curves: dict[str, dict]) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class RowsArgs:
-    """python -m mjxbench.bench.robustness --rows ground_mlp: re-evaluate shipped RL policies' rows in an
+    """python -m mjxbench.bench.robustness --rows ground_mlp: (re-)evaluate shipped RL policies' rows of an
     existing <out>/robustness.json (its magnitudes, placements, seed) and redraw robustness.{md,png},
-    the other rows kept (a retrained policy without rerunning the whole stage)."""
+    the other rows kept (a retrained or newly shipped policy without rerunning the whole stage)."""
 
-    rows: tuple[str, ...]  # directory names under --policies, already rows of <out>/robustness.json
+    rows: tuple[str, ...]  # directory names of shipped RL policies under --policies (new ones become rows)
     out: pathlib.Path = pathlib.Path("results/robustness")
     policies: pathlib.Path = pathlib.Path("checkpoints")
 
@@ -141,17 +141,19 @@ def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
     summary = json.loads((args.out / "robustness.json").read_text())
     config = RobustnessConfig(**{**summary["config"], "magnitudes": tuple(summary["config"]["magnitudes"])})
     vla = summary["vla"]["policies"]
-    unknown = [n for n in args.rows if n not in summary["policies"] or n in vla or n in summary.get("ablation", {})]
+    unknown = [n for n in args.rows if n in vla or n in summary.get("ablation", {})
+               or not (args.policies / n / "artifact.json").is_file()]
     if unknown:
-        raise ValueError(f"--rows {unknown} are not shipped RL rows of {args.out / 'robustness.json'} "
-                         f"(its rows: {summary['policies']}); run --stage robustness for new ones")
+        raise ValueError(f"--rows {unknown} are not shipped RL policies in {args.policies} (VLA heads and the "
+                         f"ablation's arms have their own programs; rows of {args.out / 'robustness.json'}: "
+                         f"{summary['policies']})")
     written = []
     for name in args.rows:
         machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
         payload = {**curve(args.policies / name, config), "machine": machine, **provenance(config)}
         written.append(write_result_json(args.out / f"{name}.json", payload))
     heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in vla}
-    return written + robustness_vla.add_rows(args.out, heads, summary["vla"])
+    return written + robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows)
 
 
 if __name__ == "__main__":

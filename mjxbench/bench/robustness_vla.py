@@ -135,13 +135,15 @@ def note(curves_by_name: dict[str, dict], vla_names, seed: int) -> str:
             f"mujoco-mjx {versions.get('mujoco-mjx')}.")
 
 
-def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict) -> list[pathlib.Path]:
-    """Rewrite <out>/robustness.{json,md,png} with `vla_curves` added to the rows it lists."""
+def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict,
+             rl_rows: tuple[str, ...] = ()) -> list[pathlib.Path]:
+    """Rewrite <out>/robustness.{json,md,png} with `vla_curves` and the RL rows `rl_rows` (their
+    <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists."""
     from mjxbench.bench.stages import write
 
     out = pathlib.Path(out)
     summary = json.loads((out / "robustness.json").read_text())
-    names = [n for n in summary["policies"] if n not in vla_curves]
+    names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_curves]
     # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
     ablation = [n for n in names if n in summary.get("ablation", {})]
     ordered = [n for n in names if n not in ablation] + ablation
