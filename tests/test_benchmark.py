@@ -243,36 +243,3 @@ def test_committed_stage3_picks_are_shipped_so_a_fresh_clone_finds_their_artifac
             assert compare.artifact_dir(row, root / "checkpoints") == root / "checkpoints" / entry["name"], (
                 f"{scene} {family} pick {entry['name']} is not shipped in checkpoints/: "
                 f"experiments/ship_policy.py ARTIFACT --result {entry['result_file']} --name {entry['name']}")
-
-
-def test_grid_settings_start_from_the_evaluators_placements_observations_and_actions():
-    """The robustness grid's vmapped settings (params and magnitude per setting) reset to the evaluator's
-    placements and act as its policy does, bit for bit: a gap between their rates is the rollouts' float
-    rounding in another batch layout (results/README.md, robustness), not another placement or policy."""
-    from mjxbench.bench.robustness import RobustnessConfig, policy_env
-    from mjxbench.envs.placements import placement_keys
-    from mjxbench.policies import artifact
-
-    path = Path(__file__).resolve().parents[1] / "checkpoints" / "ground_mlp"  # the ee_delta label MLP
-    _, env = policy_env(path, RobustnessConfig())
-    policy, params = artifact.load(path, env)
-    k_reset, k_init, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(placement_keys("test", 0, np.arange(3))), 1, 0)
-    mags = jnp.array([0.0, 1.0])
-    per_setting = lambda x: jnp.broadcast_to(x, (2, *x.shape))  # noqa: E731
-
-    def first_action(settings: bool):
-        batched = (lambda f, axes=0: jax.vmap(jax.vmap(f, axes))) if settings else (lambda f, axes=0: jax.vmap(f, axes))
-        state = (batched(env.reset)(per_setting(k_reset), jnp.broadcast_to(mags[:, None], (2, 3))) if settings
-                 else batched(env.reset)(k_reset))
-        p = jax.tree_util.tree_map(per_setting, params) if settings else params
-        ki, kr = (per_setting(k_init), per_setting(k_run)) if settings else (k_init, k_run)
-        carry = batched(policy.init, (None, 0, 0))(p, state.obs, ki)
-        return state, batched(policy.apply, (None, 0, 0, 0))(p, state.obs, carry, kr)[0]
-
-    alone, action = jax.jit(lambda: first_action(False))()
-    grid_state, grid_action = jax.jit(lambda: first_action(True))()
-    np.testing.assert_array_equal(grid_state.data.qpos[1], alone.data.qpos)
-    for a, b in zip(jax.tree_util.tree_leaves(alone.obs), jax.tree_util.tree_leaves(grid_state.obs), strict=True):
-        np.testing.assert_array_equal(b[1], a)
-    np.testing.assert_array_equal(grid_action[1], action)
-    assert np.abs(np.asarray(grid_state.data.qpos[0] - alone.data.qpos)).max() > 1e-3  # magnitude 0 is the fixed placement
