@@ -1,9 +1,10 @@
 """Where `experiments/benchmark.py --quick` spends its time: per stage, and per compiled program (not in CI).
 
     python benchmarks/quick_profile.py [benchmark.py flags, e.g. --stage all --out /tmp/q/results ...]
-        [--profile-json PATH]
+        [--profile-json PATH] [--default]
 
-Runs benchmark.py's main in this process with its --quick flag set and JAX's monitoring events
+Runs benchmark.py's main in this process with its --quick flag set (with --default: not set, the
+default protocol, e.g. one stage of it into /tmp) and JAX's monitoring events
 recorded: for every jitted program, the seconds spent tracing it to a jaxpr, lowering it to
 StableHLO and compiling it with XLA (or loading it from the persistent compilation cache: a hit),
 attributed to the benchmark stage that was running. Prints, per stage, its wall and CPU seconds
@@ -90,7 +91,9 @@ def main():
         i = argv.index("--profile-json")
         out_json = pathlib.Path(argv[i + 1])
         del argv[i:i + 2]
-    args = tyro.cli(benchmark.Args, args=argv + ["--quick"])
+    default = "--default" in argv
+    argv = [a for a in argv if a != "--default"]
+    args = tyro.cli(benchmark.Args, args=argv + ([] if default else ["--quick"]))
     monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(on_event)
     stages: dict = {}

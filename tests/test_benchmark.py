@@ -171,6 +171,18 @@ def test_grid_runs_every_setting_as_the_evaluator_runs_it():
     assert not np.allclose(out["final_distance"][0], out["final_distance"][2])  # and the magnitude
 
 
+def test_grid_chunks_are_as_few_as_the_cap_allows_and_pad_least():
+    assert grid.chunk_plan(60, 20, 2, 256) == (20, 3)  # the default sweep: 3 runs, no copies (was 3 x 24)
+    assert grid.chunk_plan(9, 50, 2, 256) == (10, 1)  # robustness' 9 magnitudes: one copy, for the 2 devices
+    for n, rollouts, n_dev, cap in [(1, 1, 1, 1), (7, 3, 2, 8), (100, 50, 2, 256), (5, 256, 1, 256), (13, 4, 4, 16)]:
+        per_run, chunks = grid.chunk_plan(n, rollouts, n_dev, cap)
+        assert per_run % n_dev == 0 and per_run // n_dev * rollouts <= max(cap, rollouts)
+        assert per_run * chunks >= n > per_run * (chunks - 1)  # every setting runs, no chunk only copies
+        fullest = max(1, min(cap // rollouts, -(-n // n_dev))) * n_dev
+        assert chunks == -(-n // fullest)  # no more runs than filling each to the cap
+        assert per_run * chunks - n < chunks * n_dev  # fewer copies than one per device and run
+
+
 def test_minimum_count_is_the_first_count_reaching_the_threshold():
     counts = (10, 20, 30, 40)
     rates = {"pickup": [0.2, 0.85, 1.0, 1.0], "place": [0.0, 0.0, 0.5, 0.9]}

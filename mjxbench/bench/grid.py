@@ -58,6 +58,16 @@ def leading(tree) -> int:
     return sizes.pop()
 
 
+def chunk_plan(n_settings: int, n_rollouts: int, n_dev: int, cap: int) -> tuple[int, int]:
+    """(settings per program run, runs): the fewest runs of at most `cap` rollouts per device, then
+    the fewest padded settings. Filling every run to the cap instead pads the last one: the sweep's
+    60 settings x 20 placements ran as 3 x 24 on 2 devices, 12 of 72 settings (17% of its rollouts) copies."""
+    most = max(1, min(cap // n_rollouts, -(-n_settings // n_dev)))  # settings per device and run
+    chunks = -(-n_settings // (most * n_dev))
+    per_device = -(-n_settings // (chunks * n_dev))
+    return per_device * n_dev, chunks
+
+
 def grid_outcomes(env, policy, max_steps: int, settings, n_rollouts: int, seed: int = 0, purpose: str = "test",
                   timing: dict | None = None) -> dict[str, np.ndarray]:
     """{outcome: (settings, n_rollouts) array} of `policy` on `env` (as the policy observes it, e.g.
@@ -71,9 +81,7 @@ def grid_outcomes(env, policy, max_steps: int, settings, n_rollouts: int, seed: 
     cap = MAX_CPU_BATCH_PER_DEVICE if jax.default_backend() == "cpu" else GPU_BATCH
     if n_rollouts < 1 or n_rollouts > cap:
         raise ValueError(f"n_rollouts={n_rollouts} must be in [1, {cap}] (rollouts of one setting share a device)")
-    per_device = max(1, min(cap // n_rollouts, -(-n // n_dev)))
-    per_run = per_device * n_dev
-    chunks = -(-n // per_run)
+    per_run, chunks = chunk_plan(n, n_rollouts, n_dev, cap)
     # Pad with copies of the last setting so every chunk has the compiled shape; dropped below.
     pad = np.minimum(np.arange(chunks * per_run), n - 1)
     padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[pad], settings)
