@@ -433,3 +433,46 @@ def test_chunked_policy_replans_exactly_every_k_steps_under_scan():
         make_chunked_policy(v, replan_every=5)
     with pytest.raises(ValueError, match="wrist_image"):
         policy_fn(pp, {key: x for key, x in obs.items() if key != "wrist_image"}, init_carry(), keys[0])
+
+
+# --- the action expert's state path: a chunk that is a steep function of a small state change ---
+STATE_GAIN = 4.0  # normalised action per normalised state: a cm of cup motion against a metre-wide range
+
+
+def state_driven_data(cfg, rng, n):
+    """Actions = +/- STATE_GAIN x state[0 / 1] over the whole chunk; every other input is noise."""
+    cond = random_cond(rng, cfg, n)
+    cond["state"] = rng.uniform(-0.15, 0.15, (n, cfg.state_dim)).astype(np.float32)
+    first = np.stack([STATE_GAIN * cond["state"][:, 0], -STATE_GAIN * cond["state"][:, 1]], -1)
+    return {"cond": cond, "actions": np.repeat(first[:, None, :], cfg.horizon, 1).astype(np.float32)}
+
+
+@pytest.mark.parametrize("octaves", [0, 4])
+def test_expert_state_path_head_follows_its_state_input(octaves):
+    v = make_variant("pi0", **TINY, state_path="expert", state_octaves=octaves)
+    assert {"state_in", "state_out"} <= set(v.init(jax.random.key(0)))
+    rng = np.random.default_rng(7)
+    params, _ = fit(v.loss, v.init(jax.random.key(0)), state_driven_data(v.config, rng, 4096), 600, 3e-3,
+                    jax.random.key(1))
+    # Move only the state of fixed distractor inputs: the predicted first action must follow its slope.
+    cond = random_cond(rng, v.config, 64)
+    s = np.linspace(-0.1, 0.1, 64).astype(np.float32)
+    cond["state"] = np.stack([s, -s, np.zeros_like(s)], -1)
+    first = np.mean([np.asarray(v.predict_chunk(params, cond, jax.random.key(k))[:, 0]) for k in range(4)], 0)
+    slopes = np.polyfit(s, first, 1)[0]
+    np.testing.assert_allclose(slopes, [STATE_GAIN, STATE_GAIN], rtol=0.25)
+
+
+def test_state_path_config_is_checked_and_old_heads_keep_their_parameters():
+    with pytest.raises(ValueError, match="state_path='wrist'"):
+        FlowHeadConfig(state_path="wrist")
+    with pytest.raises(ValueError, match="state_octaves=4 .*set state_path='expert'"):
+        FlowHeadConfig(state_octaves=4)
+    with pytest.raises(ValueError, match="state_path=.*changes what the variant is"):
+        make_variant("openvla", state_path="expert")
+    # A config stored without the fields is the prefix-token head it was trained as: no new weights.
+    old = {k: val for k, val in dataclasses.asdict(make_variant("pi05").config).items()
+           if k not in ("state_path", "state_octaves")}
+    restored = variant_from_spec({"name": "pi05", "config": old})
+    assert restored.config.state_path == "prefix"
+    assert "state_in" not in jax.eval_shape(restored.init, jax.random.key(0))

@@ -56,6 +56,8 @@ class Args:
     variants: tuple[str, ...] = VARIANTS  # Stage II VLA variants
     # Stage II heads' training (finetune_flow_head.py's defaults, sized for its CPU default run).
     vla_train: TrainConfig = TrainConfig()
+    # Stage II heads' shape overrides (finetune_flow_head.py's --head.*; the state path applies to pi0/pi05).
+    vla_head: finetune_flow_head.Head = finetune_flow_head.Head()
     image_collect_batch: int = 10  # Stage II demonstrations collected per batch (more on a GPU)
     # The scripted expert of every collected store (its noise acts in ee_delta only): the collection
     # CLI's. Ground's heads need --demo-expert.carry-noise 0.3: demonstrations that show corrections
@@ -158,7 +160,8 @@ def stage2(args: Args) -> list[pathlib.Path]:
         for variant in args.variants:
             run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
                                                eval_rollouts=args.eval_rollouts, out=args.runs / f"{scene}_{variant}",
-                                               resume=args.resume, tensorboard=False, train=args.vla_train)
+                                               resume=args.resume, tensorboard=False, train=args.vla_train,
+                                               head=vla_head(args.vla_head, variant))
             if args.quick:
                 # Short rollouts too: a VLA rollout step runs the backbone on both cameras.
                 run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5),
@@ -168,6 +171,13 @@ def stage2(args: Args) -> list[pathlib.Path]:
             if args.checkpoints is not None:
                 ship(args, result)
     return written
+
+
+def vla_head(head: finetune_flow_head.Head, variant: str) -> finetune_flow_head.Head:
+    """The Stage II head overrides of one variant: openvla's token head has no action expert to take the state path."""
+    if variant == "openvla":
+        return dataclasses.replace(head, state_path=None, state_octaves=None)
+    return head
 
 
 def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib.Path:

@@ -51,6 +51,11 @@ class Head:
     num_heads: int | None = None
     mlp_dim: int | None = None
     num_steps: int | None = None  # Euler steps per chunk at inference
+    # FlowHeadConfig.state_path / state_octaves of pi0/pi05 ("expert": the action expert reads the
+    # state too, through a sin/cos encoding of that many octaves); None: the variant's default.
+    # openvla's one-step token head has no action expert.
+    state_path: Literal["prefix", "expert"] | None = None
+    state_octaves: int | None = None
 
     def explicit(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}

@@ -25,6 +25,8 @@ Architecture: every conditioning input becomes one token (its own projection, so
 embedding is needed); the H noisy action tokens are fused with a sin/cos time embedding (pi0's
 action-time MLP) and a transformer runs over ``[cond tokens | action tokens]`` with a prefix mask:
 cond tokens attend only to each other, action tokens attend to everything (pi0's block mask).
+With ``state_path="expert"`` the state also enters every action token through its own MLP (after
+an optional sin/cos encoding, ``state_octaves``), beside the prefix token.
 Attention uses plain 2-D Dense kernels so that ``lora.py`` can adapt every projection.
 """
 
@@ -49,6 +51,7 @@ TIME_BETA_A = 1.5  # t ~ Beta(1.5, 1): biased towards t=1 (noisier inputs)
 TIME_MIN = 0.001
 TIME_MIN_PERIOD = 4e-3
 TIME_MAX_PERIOD = 4.0
+STATE_PATHS = ("prefix", "expert")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +73,17 @@ class FlowHeadConfig:
     # With subtasks: the action expert's gradient is stopped at the trunk's features (pi0.5's
     # knowledge insulation), so only the subtask-token loss trains the trunk.
     knowledge_insulation: bool = False
+    # Where the proprio state reaches the action chunk. "prefix": one linear token among the
+    # observation tokens (what heads stored before this field had). "expert": also an MLP
+    # embedding of it added to every noisy action token, so the action expert reads the state
+    # directly, not only through attention over the prefix (or, with knowledge insulation,
+    # through trunk features the flow loss cannot shape).
+    state_path: str = "prefix"
+    # With state_path "expert": octaves of a sin/cos encoding of the normalised state fed to that
+    # MLP (frequencies pi * 2^k, k < state_octaves; 0: the state alone). A cm of cup motion is a
+    # few hundredths of the normalised range, too fine a change for a network's low-frequency
+    # bias to resolve in a short CPU training (Tancik et al. 2020, Fourier features).
+    state_octaves: int = 0
     width: int = 128
     depth: int = 4
     num_heads: int = 4
@@ -111,6 +125,15 @@ class FlowHeadConfig:
         bad = [t for t in self.subtasks if not isinstance(t, str) or not t.strip()]
         if bad:
             raise ValueError(f"FlowHeadConfig.subtasks must be non-empty strings, got {bad!r}.")
+        if self.state_path not in STATE_PATHS:
+            raise ValueError(f"FlowHeadConfig.state_path={self.state_path!r}: use one of {STATE_PATHS}.")
+        if not isinstance(self.state_octaves, int) or self.state_octaves < 0:
+            raise ValueError(f"FlowHeadConfig.state_octaves={self.state_octaves!r}: must be an int >= 0.")
+        if self.state_octaves and self.state_path != "expert":
+            raise ValueError(
+                f"FlowHeadConfig.state_octaves={self.state_octaves} encodes the action expert's state input: "
+                "set state_path='expert' too, or state_octaves=0."
+            )
         if self.knowledge_insulation and not self.subtasks:
             raise ValueError(
                 "FlowHeadConfig.knowledge_insulation needs subtasks: without the subtask-token loss "
@@ -154,6 +177,14 @@ def posemb_sincos(t: jax.Array, dim: int) -> jax.Array:
     period = TIME_MIN_PERIOD * (TIME_MAX_PERIOD / TIME_MIN_PERIOD) ** fraction
     angle = t[..., None] / period * (2 * jnp.pi)
     return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+def fourier_features(x: jax.Array, octaves: int) -> jax.Array:
+    """``[x, sin(pi 2^k x), cos(pi 2^k x)]`` for k < octaves, along the last axis."""
+    if not octaves:
+        return x
+    angle = (x[..., None] * (jnp.pi * 2.0 ** jnp.arange(octaves))).reshape(*x.shape[:-1], -1)
+    return jnp.concatenate([x, jnp.sin(angle), jnp.cos(angle)], axis=-1)
 
 
 def prefix_mask(num_prefix: int, num_suffix: int, causal_suffix: bool) -> jax.Array:
@@ -228,19 +259,26 @@ def setup_action_side(head: nn.Module) -> None:
     head.action_time_out = nn.Dense(c.width)
     head.action_pos = head.param("action_pos", nn.initializers.normal(0.02), (c.horizon, c.width))
     head.action_out = nn.Dense(c.action_dim)
+    if c.state_path == "expert":
+        head.state_in = nn.Dense(c.mlp_dim)
+        head.state_out = nn.Dense(c.width)
 
 
-def action_velocity(head: nn.Module, transformer: Transformer, ctx, x_t, t):
+def action_velocity(head: nn.Module, transformer: Transformer, ctx, x_t, t, state):
     """pi0's action side: noisy chunk + time through an MLP, then ``transformer`` over ``[ctx | chunk]``.
 
     ``head`` owns what :func:`setup_action_side` creates (FlowHead runs this on its one trunk, the
-    reasoning head on its expert).
+    reasoning head on its expert); ``state`` (..., state_dim) normalised is read only with
+    ``state_path="expert"``.
     """
     c = head.cfg
     time_emb = jnp.broadcast_to(posemb_sincos(t, c.width)[..., None, :], (*x_t.shape[:-1], c.width))
     a = head.action_in(x_t)
     a = head.action_time_out(nn.swish(head.action_time_in(jnp.concatenate([a, time_emb], -1))))
     a = a + head.action_pos
+    if c.state_path == "expert":
+        a = a + head.state_out(nn.gelu(head.state_in(fourier_features(state.astype(jnp.float32), c.state_octaves))))[
+            ..., None, :]
     num_ctx = ctx.shape[-2]
     out = transformer(jnp.concatenate([ctx, a], axis=-2), prefix_mask(num_ctx, c.horizon, False))
     return head.action_out(out[..., num_ctx:, :])
@@ -274,15 +312,15 @@ class FlowHead(nn.Module):
             return obs_tokens
         return jnp.concatenate([obs_tokens, self.phase_embed(phase)[..., None, :]], axis=-2)
 
-    def velocity(self, ctx, x_t, t):
-        return action_velocity(self, self.trunk, ctx, x_t, t)
+    def velocity(self, ctx, x_t, t, state):
+        return action_velocity(self, self.trunk, ctx, x_t, t, state)
 
     def __call__(self, cond, x_t, t):
         obs = self.encode(cond)
         if self.cfg.num_phases:
             logits = self.phase_logits(obs)
-            return self.velocity(self.context(obs, jnp.argmax(logits, -1)), x_t, t), logits
-        return self.velocity(obs, x_t, t), None
+            return self.velocity(self.context(obs, jnp.argmax(logits, -1)), x_t, t, cond["state"]), logits
+        return self.velocity(obs, x_t, t, cond["state"]), None
 
 
 def init_flow_head(cfg: FlowHeadConfig, key: jax.Array) -> Params:
@@ -350,7 +388,7 @@ def flow_matching_loss(
         metrics["phase_acc"] = jnp.mean(jnp.argmax(logits, -1) == phase)
         loss = cfg.phase_loss_weight * ce
     ctx = model.apply(variables, obs, phase, method=FlowHead.context)
-    v = model.apply(variables, ctx, x_t, t, method=FlowHead.velocity)
+    v = model.apply(variables, ctx, x_t, t, cond["state"], method=FlowHead.velocity)
     mse = jnp.mean(jnp.square(v - target))
     metrics["flow_mse"] = mse
     loss = loss + mse
@@ -400,8 +438,8 @@ def sample_actions(
             logits = model.apply(variables, obs, method=FlowHead.phase_logits)
             phase = jnp.argmax(logits, -1)
     ctx = model.apply(variables, obs, phase, method=FlowHead.context)
-    return integrate(lambda x, t: model.apply(variables, ctx, x, t, method=FlowHead.velocity), cfg, batch_shape, key,
-                     steps)
+    return integrate(lambda x, t: model.apply(variables, ctx, x, t, cond["state"], method=FlowHead.velocity), cfg,
+                     batch_shape, key, steps)
 
 
 def integrate(velocity, cfg: FlowHeadConfig, batch_shape: tuple[int, ...], key: jax.Array, steps: int) -> jax.Array:

@@ -110,12 +110,12 @@ class ReasonActHead(nn.Module):
     def expert_context(self, features):
         return jax.lax.stop_gradient(features) if self.cfg.knowledge_insulation else features
 
-    def velocity(self, ctx, x_t, t):
-        return action_velocity(self, self.expert, ctx, x_t, t)
+    def velocity(self, ctx, x_t, t, state):
+        return action_velocity(self, self.expert, ctx, x_t, t, state)
 
     def __call__(self, cond, tokens, x_t, t):
         features, logits = self.reason(self.encode(cond), tokens)
-        return self.velocity(self.expert_context(features), x_t, t), logits
+        return self.velocity(self.expert_context(features), x_t, t, cond["state"]), logits
 
 
 def init_reason_act(cfg: FlowHeadConfig, key: jax.Array) -> Params:
@@ -148,7 +148,7 @@ def reason_act_loss(params: Params, cfg: FlowHeadConfig, batch: Mapping, key: ja
     ce = -jnp.mean(logp)
     x_t, t, target = flow_pair(actions, batch_shape, key)
     ctx = model.apply(variables, features, method=ReasonActHead.expert_context)
-    mse = jnp.mean(jnp.square(model.apply(variables, ctx, x_t, t, method=ReasonActHead.velocity) - target))
+    mse = jnp.mean(jnp.square(model.apply(variables, ctx, x_t, t, cond["state"], method=ReasonActHead.velocity) - target))
     loss = cfg.phase_loss_weight * ce + mse
     exact = jnp.all(jnp.argmax(logits, -1) == targets, -1)
     return loss, {"loss": loss, "flow_mse": mse, "subtask_ce": ce, "subtask_acc": jnp.mean(exact)}
@@ -191,5 +191,5 @@ def sample_reason_act(params: Params, cfg: FlowHeadConfig, cond: Mapping[str, ja
     obs = model.apply(variables, cond, method=ReasonActHead.encode)
     _, features = _decode(model, variables, obs, batch_shape)
     ctx = model.apply(variables, features, method=ReasonActHead.expert_context)
-    return integrate(lambda x, t: model.apply(variables, ctx, x, t, method=ReasonActHead.velocity), cfg, batch_shape,
-                     key, steps)
+    return integrate(lambda x, t: model.apply(variables, ctx, x, t, cond["state"], method=ReasonActHead.velocity), cfg,
+                     batch_shape, key, steps)

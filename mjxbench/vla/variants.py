@@ -168,7 +168,8 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
 _FIXED: dict[str, dict[str, Any]] = {
     "pi0": {"num_phases": 0, "subtasks": (), "knowledge_insulation": False},
     "pi05": {},
-    "openvla": {"horizon": 1, "num_phases": 0, "subtasks": (), "knowledge_insulation": False},
+    "openvla": {"horizon": 1, "num_phases": 0, "subtasks": (), "knowledge_insulation": False,
+                "state_path": "prefix", "state_octaves": 0},  # no action expert to read the state
 }
 VARIANT_NAMES = tuple(_DEFAULTS)
 
