@@ -209,3 +209,16 @@ def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):
         (tmp_path / table / f"{name}.json").write_text(json.dumps({"scene": scene}))
     rows = {(r["family"], r["name"]) for r in compare.load_rows(tmp_path)}
     assert rows == {("RL", "desk_dqn"), ("RL", "ground_mlp"), ("VLA", "ground_pi05")}
+
+
+def test_stage2_head_flags_reach_every_variant_that_has_an_action_expert():
+    from mjxbench.commands.finetune_flow_head import Head
+    from mjxbench.vla.variants import make_variant
+
+    head = Head(width=64, state_path="expert", state_octaves=6)
+    for variant in benchmark.VARIANTS:
+        config = make_variant(variant, **benchmark.vla_head(head, variant).overrides(variant)).config
+        assert config.width == 64
+        # openvla's one-step token head reads the state in its prefix only: the flag is not its.
+        want = ("prefix", 0) if variant == "openvla" else ("expert", 6)
+        assert (config.state_path, config.state_octaves) == want, variant
