@@ -14,10 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from scipy.spatial.transform import Rotation
+from state_probe import held_out_transport, load_arrays, sensitivity  # this folder's probe
 
-from mjxbench.demos.dataset import Dataset
-from mjxbench.learn.features import suction_command
 from mjxbench.learn.splits import episode_split
 from mjxbench.vla import data as vdata
 
@@ -26,28 +24,13 @@ p.add_argument("--store", required=True)
 p.add_argument("--steps", type=int, default=6000)
 p.add_argument("--prev-action", action="store_true")
 args = p.parse_args()
-ds = Dataset(args.store)
-parts = {k: [] for k in ("ee", "suc", "action", "prev", "phase")}
-for i in range(len(ds)):
-    ep = ds.load(i, ["obs/ee", "obs/suction", "obs/object", "action/ee_delta", "stage/pickup"])
-    parts["ee"].append(ep["obs/ee"])
-    parts["suc"].append(suction_command(ep))
-    parts["action"].append(ep["action/ee_delta"].astype(np.float32))
-    parts["prev"].append(vdata.previous_actions(ep["action/ee_delta"]))
-    parts["phase"].append(vdata.phase_labels(ep, vdata.DataConfig().place_radius))
-A = {k: np.concatenate(v) for k, v in parts.items()}
+ds, A = load_arrays(args.store)
 offsets = np.concatenate([[0], np.cumsum(ds.lengths)])
 train_eps, val_eps = episode_split(len(ds), 0.1, 0)
-
-
-def rows(eps):
-    return np.concatenate([np.arange(offsets[e], offsets[e + 1]) for e in eps])
-
-
-train_rows, val_rows = rows(train_eps), rows(val_eps)
+train_rows = np.concatenate([np.arange(offsets[e], offsets[e + 1]) for e in train_eps])
 state = np.asarray(vdata.proprio(A["ee"], A["suc"]))
 mu, sd = state[train_rows].mean(0), state[train_rows].std(0) + 1e-3
-idx = val_rows[A["phase"][val_rows] == 2]  # transport
+idx = held_out_transport(ds, val_eps, A["phase"])
 
 
 def inputs(st, prev):
@@ -88,19 +71,8 @@ def first_action(st):
     return np.asarray(model.apply(params, inputs(st, A["prev"][idx])))
 
 
-base, label = first_action(state[idx]), A["action"][idx]
-rot_sens, trans_sens = [], []
-for ax in range(3):
-    turn = np.zeros(3)
-    turn[ax] = np.radians(10)
-    q = A["ee"][idx, 3:]
-    turned = (Rotation.from_rotvec(turn) * Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], 1))).as_quat()
-    ee = A["ee"][idx].copy()
-    ee[:, 3:] = np.concatenate([turned[:, 3:], turned[:, :3]], 1)
-    rot_sens.append(round(float((first_action(np.asarray(vdata.proprio(ee, A["suc"][idx]))) - base).mean(0)[3 + ax]), 3))
-    ee = A["ee"][idx].copy()
-    ee[:, ax] += 0.02
-    trans_sens.append(round(float((first_action(np.asarray(vdata.proprio(ee, A["suc"][idx]))) - base).mean(0)[ax]), 3))
+base, rot_sens, trans_sens = sensitivity(first_action, A, idx)
+label = A["action"][idx]
 print(f"mlp prev_action={args.prev_action} {args.steps} steps: train mse {float(losses[-100:].mean()):.4f}; val transport "
       f"rmse trans {np.sqrt(((base - label)[:, :3] ** 2).mean()):.3f} rot {np.sqrt(((base - label)[:, 3:6] ** 2).mean()):.3f}")
-print("sensitivity rot", rot_sens, "trans", trans_sens)
+print("sensitivity rot", np.round(rot_sens, 3).tolist(), "trans", np.round(trans_sens, 3).tolist())
