@@ -255,3 +255,16 @@ def test_committed_stage3_picks_are_shipped_so_a_fresh_clone_finds_their_artifac
             assert compare.artifact_dir(row, root / "checkpoints") == root / "checkpoints" / entry["name"], (
                 f"{scene} {family} pick {entry['name']} is not shipped in checkpoints/: "
                 f"experiments/ship_policy.py ARTIFACT --result {entry['result_file']} --name {entry['name']}")
+
+
+def test_stage2_head_flags_reach_every_variant_that_has_an_action_expert():
+    from mjxbench.commands.finetune_flow_head import Head
+    from mjxbench.vla.variants import make_variant
+
+    head = Head(width=64, state_path="expert", state_octaves=6)
+    for variant in benchmark.VARIANTS:
+        config = make_variant(variant, **benchmark.vla_head(head, variant).overrides(variant)).config
+        assert config.width == 64
+        # openvla's one-step token head reads the state in its prefix only: the flag is not its.
+        want = ("prefix", 0) if variant == "openvla" else ("expert", 6)
+        assert (config.state_path, config.state_octaves) == want, variant
