@@ -42,6 +42,11 @@ VERSIONED_DISTRIBUTIONS = (
 _PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
 
 
+def machine_load() -> dict:
+    """The load the timings were taken under (other processes share the cores)."""
+    return {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
+
+
 def provenance(config) -> dict:
     """{"config", "git_rev", "versions", "platform", "created"} for a result payload.
 

@@ -133,10 +133,8 @@ class RowsArgs:
 
 
 def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
-    import os
-
     from mjxbench.bench import robustness_vla
-    from mjxbench.provenance import provenance, write_result_json
+    from mjxbench.provenance import machine_load, provenance, write_result_json
 
     summary = json.loads((args.out / "robustness.json").read_text())
     config = RobustnessConfig(**{**summary["config"], "magnitudes": tuple(summary["config"]["magnitudes"])})
@@ -149,8 +147,7 @@ def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
                          f"{summary['policies']})")
     written = []
     for name in args.rows:
-        machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
-        payload = {**curve(args.policies / name, config), "machine": machine, **provenance(config)}
+        payload = {**curve(args.policies / name, config), "machine": machine_load(), **provenance(config)}
         written.append(write_result_json(args.out / f"{name}.json", payload))
     heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in vla}
     return written + robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows)

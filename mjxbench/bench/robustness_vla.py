@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 import time
 
@@ -38,7 +37,7 @@ from mjxbench.eval.evaluator import STAGES, make_rollout
 from mjxbench.eval.loading import LEARNED
 from mjxbench.sharding import batch_sharding
 from mjxbench.policies import artifact
-from mjxbench.provenance import git_revision, package_versions, provenance, write_result_json
+from mjxbench.provenance import git_revision, machine_load, package_versions, provenance, write_result_json
 
 VLA_FAMILIES = LEARNED["flow"][0]
 
@@ -175,7 +174,7 @@ def main(args: Args) -> list[pathlib.Path]:
         return add_rows(args.out, {n: json.loads((args.out / f"{n}.json").read_text()) for n in args.vla.policies},
                         summary["vla"])
     t0, c0 = time.perf_counter(), time.process_time()
-    machine = {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
+    machine = machine_load()
     rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)
     extra = {"policies": sorted(rows), "machine": machine,
              "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 import time
 
@@ -28,14 +27,9 @@ from mjxbench.learn.demos import load_demos
 from mjxbench.bench import compare, robustness, robustness_vla, sweep
 from mjxbench.envs import make
 from mjxbench.policies import artifact
-from mjxbench.provenance import provenance, to_json_safe, write_result_json
+from mjxbench.provenance import machine_load, provenance, to_json_safe, write_result_json
 
 RL_FAMILIES = ("mlp", "dqn", "hrl")
-
-
-def machine() -> dict:
-    """The load the timings were taken under (other processes share the cores)."""
-    return {"loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
 
 
 BOOKKEEPING = ("out", "resume", "tensorboard")  # settings that do not change a run's numbers
@@ -124,7 +118,7 @@ def sweep_scene(args, scene: str) -> list[pathlib.Path]:
     episodes, demos = load_demos(env, store, n)
     learners = sweep.run(env, episodes, config)
     payload = {"scene": scene, "demos": demos, "demo_require": require, "episode_steps": int(env.episode_steps),
-               "learners": learners, "machine": machine(),
+               "learners": learners, "machine": machine_load(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick},
                **provenance(config)}
@@ -173,15 +167,15 @@ def robustness_stage(args) -> list[pathlib.Path]:
     curves, written = {}, []
     for name, path in policies.items():
         curves[name] = robustness.curve(path, config, max_steps=steps.get(name))
-        payload = {**curves[name], "machine": machine(), **provenance(config)}
+        payload = {**curves[name], "machine": machine_load(), **provenance(config)}
         if name in ablation:
             payload["ablation"] = {"noise": name.rsplit("_", 1)[1], "training": ablation[name],
                                    "dqn": dataclasses.asdict(args.ablation)}
         written.append(write_result_json(out / f"{name}.json", payload))
     vla = robustness_vla.heads(args.policies, args.robustness_vla.policies, args.scenes)
-    curves |= robustness_vla.curves(vla, config, args.robustness_vla, out, machine())
+    curves |= robustness_vla.curves(vla, config, args.robustness_vla, out, machine_load())
     written += [out / f"{name}.json" for name in vla]
-    summary = {"policies": sorted(curves), "ablation": ablation, "machine": machine(),
+    summary = {"policies": sorted(curves), "ablation": ablation, "machine": machine_load(),
                "vla": {"policies": sorted(vla), "config": dataclasses.asdict(args.robustness_vla)},
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick}, **provenance(config)}
@@ -194,7 +188,7 @@ def robustness_stage(args) -> list[pathlib.Path]:
 def stage3(args) -> list[pathlib.Path]:
     t0, c0 = time.perf_counter(), time.process_time()
     comparison = compare.compare(args.out, args.checkpoints or args.policies)
-    payload = {**comparison, "machine": machine(), "wall_seconds": time.perf_counter() - t0,
+    payload = {**comparison, "machine": machine_load(), "wall_seconds": time.perf_counter() - t0,
                "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick},
                **provenance({"out": str(args.out), "checkpoints": str(args.checkpoints or args.policies)})}
