@@ -245,6 +245,19 @@ def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):
     assert rows == {("RL", "desk_dqn"), ("RL", "ground_mlp"), ("VLA", "ground_pi05")}
 
 
+
+def test_stage1_ships_extra_rows_under_their_own_name(tmp_path, monkeypatch):
+    # Stage III may pick an extra row (desk's mlp_ee): --checkpoints ships it beside, not over, the
+    # scene's reference MLP.
+    shipped = {}
+    monkeypatch.setattr(benchmark, "stage1_runs", lambda args, scene: {n: (None, n) for n in ("mlp", "mlp_ee")})
+    monkeypatch.setattr(benchmark, "run", lambda args, name, main, run_args: {"artifact": f"runs/{name}/artifact"})
+    monkeypatch.setattr(benchmark, "record", lambda args, table, name, result, run_args: tmp_path / f"{name}.json")
+    monkeypatch.setattr(benchmark.reference, "ship",
+                        lambda source, root, result, rollouts, name=None: shipped.setdefault(source, name))
+    benchmark.stage1(benchmark.Args(rl_scenes=("desk",), checkpoints=tmp_path / "checkpoints"))
+    assert shipped == {"runs/mlp/artifact": None, "runs/mlp_ee/artifact": "desk_mlp_ee"}
+
 def test_committed_stage3_picks_are_shipped_so_a_fresh_clone_finds_their_artifacts():
     root = Path(__file__).resolve().parents[1]
     picks = json.loads((root / "results" / "stage3" / "comparison.json").read_text())["scenes"]

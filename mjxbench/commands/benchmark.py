@@ -57,7 +57,7 @@ TABLE1_MLP = MLPRow("joint_delta", BCConfig(smoothing=SmoothingConfig(window=5, 
 LABEL_MLP = BCConfig(target="label", hidden=(256, 256, 256), fit=FitConfig(steps=6000))
 GROUND_MLP = MLPRow("ee_delta", LABEL_MLP)
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
-EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows: reported, not shipped
+EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows, shipped as <scene>_<row> (not the scene's reference policy of the family)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,8 +173,8 @@ def stage1(args: Args) -> list[pathlib.Path]:
         for name, (main, run_args) in stage1_runs(args, scene).items():
             result = run(args, name, main, run_args)
             written.append(record(args, table, f"{scene}_{name}", result, run_args))
-            if args.checkpoints is not None and name not in EXTRA_ROWS:
-                ship(args, result)
+            if args.checkpoints is not None:
+                ship(args, result, f"{scene}_{name}" if name in EXTRA_ROWS else None)
     return written
 
 
@@ -213,9 +213,9 @@ def record(args: Args, table: str, name: str, result: dict, run_args) -> pathlib
     return write_result_json(args.out / table / f"{name}.json", kept)
 
 
-def ship(args: Args, result: dict) -> pathlib.Path:
-    """The run's artifact to <checkpoints>/<scene>_<family>/, replayed for its expected.json."""
-    dest = reference.ship(result["artifact"], args.checkpoints, result, args.ci_rollouts)
+def ship(args: Args, result: dict, name: str | None = None) -> pathlib.Path:
+    """The run's artifact to <checkpoints>/<name or scene_family>/, replayed for its expected.json."""
+    dest = reference.ship(result["artifact"], args.checkpoints, result, args.ci_rollouts, name=name)
     print(f"shipped {dest}")
     return dest
 
