@@ -96,6 +96,7 @@ def main(args: Args) -> dict:
                                         desc=f"mlp {args.scene}", constants=constants, on_row=log.row)
     train_seconds = time.perf_counter() - t_train
     curve = lambda key: np.asarray([row[key] for row in history], float)  # noqa: E731  (chunks, seeds)
+    val_error = float(curve("val_joint_angle_error")[-1].mean())  # held-out one-step error of the regressed motion
     overfit = overfit_signal(curve("train_loss").mean(1), curve("val_loss").mean(1), args.bc.overfit_tolerance)
     error_name = "joint-angle error (rad/step)" if args.bc.target == "motion" else "label motion error (action units)"
     plot_history(history, args.out / "curves.png",
@@ -127,8 +128,8 @@ def main(args: Args) -> dict:
         pickup_fixed=fixed["pickup"],
         fixed=fixed,
         # A label network's error is in ee_delta action units, not radians: Table 1's column stays empty.
-        **({"joint_angle_error": float(curve("val_joint_angle_error")[-1].mean())} if args.bc.target == "motion"
-           else {"joint_angle_error": None, "label_error": float(curve("val_joint_angle_error")[-1].mean())}),
+        **({"joint_angle_error": val_error} if args.bc.target == "motion"
+           else {"joint_angle_error": None, "label_error": val_error}),
         overfit=overfit["overfit"],
         overfit_detail=overfit,
         demos=demo_info,
