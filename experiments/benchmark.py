@@ -23,8 +23,8 @@ seeds, git revision, versions, placement stream) is copied to <out>/table1/ (des
 <out>/table1_<scene>/ or <out>/table2/, after which <out>/README.md's tables are regenerated
 (python -m mjxbench.eval.report <out>). --reuse keeps a finished run of the same config.
 
-With --checkpoints DIR each trained policy (not the extra mlp_ee row) is shipped to
-DIR/<scene>_<family>/ by mjxbench.policies.reference.ship: its artifact, and an expected.json
+With --checkpoints DIR each trained policy is shipped to DIR/<scene>_<family>/ (Table 1's extra
+rows to DIR/<scene>_<row>/, e.g. desk_mlp_ee) by mjxbench.policies.reference.ship: its artifact, and an expected.json
 recorded by replaying it on --ci-rollouts test placements exactly as tests/test_cli_smoke.py
 does (the hull of that replay's interval and the --eval-rollouts-placement one).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
