@@ -92,9 +92,12 @@ def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
     result = _json(args.out / "sweep" / "desk.json")
     _provenance(result)
     cfg = args.sweep
-    assert result["config"]["counts"] == list(cfg.counts) and result["demos"]["count"] == max(cfg.counts)
-    assert set(result["learners"]) == set(cfg.learners)
-    for learner in result["learners"].values():
+    assert result["config"]["counts"] == list(cfg.counts)
+    assert set(result["learners"]) == set(cfg.learners) == {"mlp", "dqn", "mlp_label"}
+    for name, learner in result["learners"].items():
+        # Each learner on its own store: the label MLP on ee_delta demonstrations, the others on joint_delta.
+        assert learner["demos"]["count"] == max(cfg.counts) and learner["demos"]["action_space"] == sweep.ACTION_SPACE[name]
+        assert learner["action_space"] == sweep.ACTION_SPACE[name]
         assert [row["n_demos"] for row in learner["curve"]] == list(cfg.counts)
         for row, outcomes in zip(learner["curve"], learner["per_rollout"]["pickup"], strict=True):
             assert np.shape(outcomes) == (cfg.seeds, cfg.eval_rollouts)
@@ -103,7 +106,7 @@ def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
             assert row["pickup"]["per_seed"] == pytest.approx(np.mean(outcomes, 1).tolist())
         assert set(learner["min_demos"]) == {"pickup_80", "pickup_100", "place_80"}
         assert learner["timing"]["train_cpu_seconds"] > 0
-    assert "| MLP |" in (args.out / "sweep" / "desk.md").read_text()
+    assert "| MLP |" in (args.out / "sweep" / "desk.md").read_text() and "| MLP (label) |" in (args.out / "sweep" / "desk.md").read_text()
 
 
 def test_quick_robustness_covers_the_magnitudes_and_the_noise_ablation(quick):
@@ -227,13 +230,16 @@ def test_stage1_runs_trains_on_given_stores_of_the_named_scene(tmp_path):
         benchmark.MLPRow("joint_delta", benchmark.LABEL_MLP)
 
 
-def test_stage3_reads_the_sweep_only_for_the_sweeps_lattice_learners(tmp_path):
+def test_stage3_reads_the_sweep_of_the_rows_learner(tmp_path):
     (tmp_path / "sweep").mkdir()
-    entry = {"count": 10, "ci": [10, 10]}
-    (tmp_path / "sweep" / "ground.json").write_text(json.dumps({"learners": {"mlp": {"min_demos": {"pickup_80": entry}}}}))
-    row = lambda space: {"name": "ground_mlp", "data": {"scene": "ground", "action_space": space}}  # noqa: E731
-    assert compare.row_sweep_minimum(tmp_path, row("joint_delta")) == entry
-    assert compare.row_sweep_minimum(tmp_path, row("ee_delta")) is None  # the label MLP: not the sweep's learner
+    lattice, label = {"count": 10, "ci": [10, 10]}, {"count": 30, "ci": [20, 40]}
+    (tmp_path / "sweep" / "ground.json").write_text(json.dumps({"learners": {
+        "mlp": {"min_demos": {"pickup_80": lattice}}, "mlp_label": {"min_demos": {"pickup_80": label}}}}))
+    row = lambda space, target: {"name": "ground_mlp", "data": {"scene": "ground", "action_space": space,  # noqa: E731
+                                                                "config": {"bc": {"target": target}}}}
+    assert compare.row_sweep_minimum(tmp_path, row("joint_delta", "motion")) == lattice
+    assert compare.row_sweep_minimum(tmp_path, row("ee_delta", "label")) == label  # Stage I's ground MLP
+    assert compare.row_sweep_minimum(tmp_path, row("ee_delta", "motion")) is None  # the joint-motion MLP via IK: none
 
 
 def test_stage3_rows_include_stage1_on_other_scenes(tmp_path):

@@ -195,6 +195,14 @@ class BCConfig:
             raise ValueError(f"val_fraction={self.val_fraction} must be in (0, 1)")
 
 
+# The label MLP: regressing the ee_delta label of ee_delta demonstrations with a third layer and
+# 6000 steps places on ground (results/ground_place/: 46% where 2 x 256 at 3000 steps placed 0%),
+# and on desk's 100 ee_delta demonstrations (Table 1's mlp_ee) gives 100 / 94 / 94% against the
+# joint-motion MLP's 72 / 0 / 0% (50 test placements each). Stage I's ground MLP and desk's extra
+# row, and the sweep's "mlp_label" learner.
+LABEL_MLP = BCConfig(target="label", hidden=(256, 256, 256), fit=FitConfig(steps=6000))
+
+
 class BCParams(NamedTuple):
     """Everything the deployed policy needs: network weights and the fixed normalisers."""
 
@@ -219,26 +227,31 @@ class BCProblem(NamedTuple):
         return BCParams(fit_state.params, self.obs_norm, self.dq_norm)
 
 
+def regression_rows(steps: DemoSteps, target: str) -> tuple[DemoSteps, np.ndarray]:
+    """(the rows `target` learns from, their regressed motion). The label target learns every step,
+    the terminal ones too (often the release); the joint motion needs the next observation, so the
+    motion target learns the transitions."""
+    if target == "motion":
+        steps = steps.transitions()
+        return steps, steps.dq
+    return steps, steps.label[:, :LABEL_MOTION]
+
+
+def regression_data(steps: DemoSteps, motion: np.ndarray, obs_norm: Normalizer, release_weight: float) -> dict:
+    """The fitter's rows (bc_loss's batch): standardised observations, motion, suction, row weights."""
+    return {"x": jnp.asarray(obs_norm.normalize(steps.obs)), "dq": jnp.asarray(motion),
+            "suction": jnp.asarray(steps.suction), "weight": jnp.asarray(row_weights(steps, release_weight))}
+
+
 def make_bc(train: DemoSteps, val: DemoSteps, config: BCConfig = BCConfig()) -> BCProblem:
-    """The label target learns every step, the terminal ones too (often the release); the joint
-    motion needs the next observation, so the motion target learns the transitions."""
-    if config.target == "motion":
-        train, val = train.transitions(), val.transitions()
-    motion = (lambda s: s.dq) if config.target == "motion" else (lambda s: s.label[:, :LABEL_MOTION])  # noqa: E731
-    n = motion(train).shape[1]
-    obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(motion(train))
+    (train, y_train), (val, y_val) = regression_rows(train, config.target), regression_rows(val, config.target)
+    n = y_train.shape[1]
+    obs_norm, dq_norm = Normalizer.fit(train.obs), Normalizer.fit(y_train)
     model = MLP(config.hidden, n + 1)
-
-    def data(steps: DemoSteps) -> dict:
-        return {
-            "x": jnp.asarray(obs_norm.normalize(steps.obs)),
-            "dq": jnp.asarray(motion(steps)),
-            "suction": jnp.asarray(steps.suction),
-            "weight": jnp.asarray(row_weights(steps, config.release_weight)),
-        }
-
     fitter = make_fit(model, bc_loss(model, n, dq_norm, config.suction_weight), obs_norm.normalize(train.obs[0]), config.fit)
-    return BCProblem(model, fitter, data(train), data(val), obs_norm, dq_norm, train.dq.shape[1], config.target)
+    return BCProblem(model, fitter, regression_data(train, y_train, obs_norm, config.release_weight),
+                     regression_data(val, y_val, obs_norm, config.release_weight), obs_norm, dq_norm,
+                     train.dq.shape[1], config.target)
 
 
 def row_weights(steps: DemoSteps, release_weight: float) -> np.ndarray:
@@ -362,10 +375,17 @@ def artifact_config(problem: BCProblem, hidden, action_space: str = ctl.EE_DELTA
                     image: dict | None = None) -> dict:
     """What `_build_artifact` needs to rebuild the policy of `problem` acting in `action_space`;
     ``image`` as `bc_policy` takes it (absent from the config of an agent without image features)."""
-    return {"hidden": list(hidden), "inputs": int(problem.obs_norm.center.shape[0]), "n_joints": int(problem.n_joints),
+    return policy_config(hidden, int(problem.obs_norm.center.shape[0]), problem.n_joints, action_space, deadband,
+                         problem.target, image)
+
+
+def policy_config(hidden, inputs: int, n_joints: int, action_space: str, deadband: float = 0.5,
+                  target: str = "motion", image: dict | None = None) -> dict:
+    """artifact_config's dict from its fields (the sweep builds its policies without a BCProblem)."""
+    return {"hidden": list(hidden), "inputs": int(inputs), "n_joints": int(n_joints),
             "action_space": action_space, "deadband": float(deadband), **image_input.config_entry(image),
             # absent for the paper's motion target, as artifacts recorded it before labels were a target
-            **({"target": problem.target} if problem.target != "motion" else {})}
+            **({"target": target} if target != "motion" else {})}
 
 
 def _build_artifact(config, env):

@@ -105,9 +105,12 @@ def sweep_minimum(root: pathlib.Path, scene: str, learner: str) -> dict | None:
 
 
 def row_sweep_minimum(root: pathlib.Path, row: dict) -> dict | None:
-    """The sweep's fewest demonstrations to 80% pickup for the row's learner. The sweep's learners act
-    on the joint lattice, so a row acting otherwise (the ee_delta label MLP) is another learner: None."""
+    """The sweep's fewest demonstrations to 80% pickup for the row's learner: a label MLP row (desk's
+    mlp_ee, ground's mlp) is the sweep's "mlp_label", a joint_delta row the learner of its name; a
+    row acting otherwise is none of the sweep's learners: None."""
     d = row["data"]
+    if d.get("config", {}).get("bc", {}).get("target") == "label":
+        return sweep_minimum(root, d["scene"], "mlp_label")
     if d.get("action_space") != "joint_delta":
         return None
     return sweep_minimum(root, d["scene"], row["name"].split("_", 1)[1])

@@ -82,8 +82,12 @@ def stage1_store(args, scene: str, action_space: str) -> pathlib.Path:
     image store (its first --n-demos-<scene>), which saves CI a collection program of its own."""
     if args.quick and action_space == "ee_delta":
         return collect(args, scene, stage2_demos(args, scene), action_space, images=True)
-    lattice = RL_DEMO_REQUIRE.get(scene, "align") if action_space == "joint_delta" else "align"
-    return collect(args, scene, args.n_demos, action_space, require=args.rl_demo_require or lattice)
+    return collect(args, scene, args.n_demos, action_space, require=stage1_require(args, scene, action_space))
+
+
+def stage1_require(args, scene: str, action_space: str) -> str:
+    """The stage Stage I's demonstrations in `action_space` reach (--rl-demo-require, else RL_DEMO_REQUIRE's)."""
+    return args.rl_demo_require or (RL_DEMO_REQUIRE.get(scene, "align") if action_space == "joint_delta" else "align")
 
 
 def write(out: pathlib.Path, stem: str, payload: dict, markdown: str, fig) -> list[pathlib.Path]:
@@ -106,27 +110,50 @@ def sweep_stage(args) -> list[pathlib.Path]:
     return written
 
 
+def sweep_store(args, scene: str, action_space: str, n: int) -> tuple[pathlib.Path, str]:
+    """(store, the stage its demonstrations reach) of the sweep's `action_space` learners: Stage I's
+    demonstrations and more, as Stage I collects them (stage1_store): episode i is
+    demonstration-stream placement i among those reaching that stage, so the store's first
+    --n-demos episodes are Stage I's. --quick: Stage I's own store (the ee_delta one is Stage II's
+    image store, which saves CI a collection; the quick counts fit it)."""
+    require = stage1_require(args, scene, action_space)
+    if args.quick:
+        return stage1_store(args, scene, action_space), require
+    return collect(args, scene, max(args.n_demos, n), action_space, require=require), require
+
+
 def sweep_scene(args, scene: str) -> list[pathlib.Path]:
+    """One scene's sweep. --reuse keeps the curve of a learner whose settings and store match the
+    earlier <out>/sweep/<scene>.json (sweep.reusable): adding a learner trains only that one."""
     config = args.sweep
     t0, c0 = time.perf_counter(), time.process_time()
     n = max(config.counts)
-    env = make(scene, action_space="joint_delta", perturbation="paper", episode_steps=steps_of(args, scene))
-    # Stage I's demonstrations and more: episode i is demonstration-stream placement i (among those
-    # reaching Stage I's stage), so the store's first --n-demos episodes are Stage I's.
-    require = args.rl_demo_require or RL_DEMO_REQUIRE.get(scene, "align")
-    store = collect(args, scene, max(args.n_demos, n), "joint_delta", require=require)
-    episodes, demos = load_demos(env, store, n)
-    learners = sweep.run(env, episodes, config)
-    payload = {"scene": scene, "demos": demos, "demo_require": require, "episode_steps": int(env.episode_steps),
-               "learners": learners, "machine": machine_load(),
+    steps = steps_of(args, scene)
+    path = args.out / "sweep" / f"{scene}.json"
+    previous = json.loads(path.read_text()) if args.reuse and path.is_file() else None
+    demos, stores, reuse = {}, {}, {}
+    for space in sorted({sweep.ACTION_SPACE[learner] for learner in config.learners}):
+        env = make(scene, action_space=space, perturbation="paper", episode_steps=steps)
+        store, require = sweep_store(args, scene, space, n)
+        episodes, info = load_demos(env, store, n)
+        demos[space], stores[space] = (env, episodes), {"demos": info, "demo_require": require}
+    for learner in config.learners:
+        kept = sweep.reusable(previous, learner, config, stores[sweep.ACTION_SPACE[learner]]["demos"], steps)
+        if kept is not None:
+            reuse[learner] = kept
+    learners = {name: {**entry, **stores[sweep.ACTION_SPACE[name]]}
+                for name, entry in sweep.run(demos, config, reuse).items()}
+    payload = {"scene": scene, "episode_steps": steps, "learners": learners, "machine": machine_load(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
                "benchmark": {"command": artifact.default_command(), "quick": args.quick},
                **provenance(config)}
     offline = (f"; the DQN trains its offline phase only ({config.dqn.offline_updates} updates, no online "
                f"interaction)" if "dqn" in config.learners else "")
-    title = (f"Fewest demonstrations reaching each threshold ({scene}; demonstrations reaching {require}; "
+    sources = "; ".join(f"{', '.join(sweep.NAMES[m] for m in config.learners if sweep.ACTION_SPACE[m] == space)}: "
+                        f"{space} demonstrations reaching {stores[space]['demo_require']}" for space in stores)
+    title = (f"Fewest demonstrations reaching each threshold ({scene}; {sources}; "
              f"{config.seeds} seeds x {config.eval_rollouts} test placements per count, counts "
-             f"{config.counts[0]}..{config.counts[-1]}, {int(env.episode_steps)}-step episodes{offline}; "
+             f"{config.counts[0]}..{config.counts[-1]}, {steps}-step episodes{offline}; "
              f"[95% bootstrap interval])")
     return write(args.out / "sweep", scene, payload, title + "\n\n" + sweep.table(payload), sweep.figure(payload))
 

@@ -8,9 +8,13 @@ the store's rows, repeated to the longest count's length so every count has one 
 minibatch sampler draws only from the first rows(c) (Fitter.step's / the DQN's "rows" bound), so
 no count sees another's demonstrations. Each count fits its own normalisers on its own rows.
 
-Learners: "mlp" (the Stage I regression MLP acting on the joint lattice) and "dqn" (its offline
+Learners: "mlp" (the Stage I regression MLP acting on the joint lattice), "dqn" (its offline
 phase: the margin + TD updates on the demonstrations at the Stage I alpha; the online phase steps
-num_envs MJX envs per run and is not swept, see SweepConfig.dqn).
+num_envs MJX envs per run and is not swept, see SweepConfig.dqn), both on joint_delta
+demonstrations; and "mlp_label" (the label MLP, mlp_bc.LABEL_MLP: Stage I's ground MLP and desk's
+extra row mlp_ee, regressing the stored ee_delta label of ee_delta demonstrations and acting in
+ee_delta). A learner is named by what it learns, not by the scene's Stage I row, so one name is one
+learner on every scene (on ground "mlp" is the lattice MLP, Stage I's row there the label MLP).
 
 Reported per count: pickup / place / align pooled over seeds x rollouts (Wilson interval) and
 the per-seed rates; per threshold (80% / 100% pickup, 80% place) the smallest count whose pooled
@@ -22,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +35,8 @@ from matplotlib.figure import Figure
 
 from mjxbench.agents.dqn import DQNConfig, QParams, make_trainer, transitions
 from mjxbench.agents.dqn import artifact_config as dqn_artifact_config
-from mjxbench.agents.mlp_bc import BCConfig, BCParams, FitConfig, bc_loss, make_fit, row_weights, seed_keys
+from mjxbench.agents.mlp_bc import (LABEL_MLP, BCConfig, BCParams, FitConfig, bc_loss, make_fit, policy_config,
+                                    regression_rows, row_weights, seed_keys)
 from mjxbench.agents.networks import MLP
 from mjxbench.learn.demos import DemoSteps, demo_steps
 from mjxbench.learn.normalize import Normalizer
@@ -41,9 +46,15 @@ from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.eval.evaluator import STAGES
 from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import artifact
+from mjxbench.provenance import to_json_safe
 from mjxbench.sharding import batch_sharding
 
-LEARNERS = ("mlp", "dqn")
+LEARNERS = ("mlp", "dqn", "mlp_label")
+# The action space of each learner's demonstrations, and the one its policy acts in.
+ACTION_SPACE = {"mlp": "joint_delta", "dqn": "joint_delta", "mlp_label": "ee_delta"}
+NAMES = {"mlp": "MLP", "dqn": "DQN", "mlp_label": "MLP (label)"}  # tables and legends
+OWN_CONFIG = {"mlp": "bc", "dqn": "dqn", "mlp_label": "label"}  # each learner's field of SweepConfig
+SHARED_CONFIG = ("counts", "seeds", "eval_rollouts", "eval_seed", "bootstrap")  # every learner's
 THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
 DEADBAND = mlp_command.Args.deadband  # the MLP's joint_delta deadband: Stage I's (train_mlp.py's default)
 
@@ -59,6 +70,9 @@ class SweepConfig:
     bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
     # The offline phase at Stage I's selected alpha (results/table1/desk_dqn.json: 1.0).
     dqn: DQNConfig = DQNConfig(offline_updates=1000, online_iterations=0, alphas=(1.0,))
+    # Stage I's label MLP at its own budget: 2 x 256 at 3000 steps placed 0% on ground where this
+    # placed 46% (results/ground_place), so a cut budget would sweep another learner.
+    label: BCConfig = LABEL_MLP
     bootstrap: int = 1000  # replicates of the minimum-count interval
 
     def __post_init__(self):
@@ -70,6 +84,9 @@ class SweepConfig:
         unknown = set(self.learners) - set(LEARNERS)
         if unknown:
             raise ValueError(f"learners {sorted(unknown)} unknown; choose from {list(LEARNERS)}")
+        if self.bc.target != "motion" or self.label.target != "label":
+            raise ValueError(f"bc regresses the joint motion (learner mlp) and label the ee_delta label (mlp_label); got "
+                             f"bc.target={self.bc.target!r}, label.target={self.label.target!r}")
         if self.dqn.online_iterations:
             raise ValueError("the sweep trains the DQN's offline phase only; set dqn.online_iterations=0")
         if len(self.dqn.alphas) != 1:
@@ -103,27 +120,28 @@ def _sharded(fn, n_counts: int):
     return jax.jit(fn, in_shardings=sharding, out_shardings=sharding)
 
 
-def train_mlp(steps: DemoSteps, config: SweepConfig):
-    """-> (BCParams with leading (counts, seeds) axes, the MLP): Stage I's regression per count and seed."""
-    if config.bc.target != "motion":
-        raise ValueError(f"the sweep's MLP regresses the joint motion; got --bc.target {config.bc.target!r} (use train_mlp.py)")
+def train_mlp(steps: DemoSteps, bc: BCConfig, config: SweepConfig):
+    """-> (BCParams with leading (counts, seeds) axes, the MLP): the regression of `bc.target`
+    (mlp_bc.regression_rows: the motion target on the transitions, the label target on every step)
+    per count and seed, on all of a count's rows (no validation split: the test placements judge)."""
+    steps, motion = regression_rows(steps, bc.target)
     rows = prefix_rows(steps, config.counts)
-    n = steps.dq.shape[1]
+    n = motion.shape[1]
     obs_norm = _stack([Normalizer.fit(steps.obs[:r]) for r in rows])
-    dq_norm = _stack([Normalizer.fit(steps.dq[:r]) for r in rows])
+    dq_norm = _stack([Normalizer.fit(motion[:r]) for r in rows])
     idx = _padded(rows)
     data = {"x": jax.vmap(lambda nm, i: nm.normalize(jnp.asarray(steps.obs)[i]))(obs_norm, idx),
-            "dq": jnp.asarray(steps.dq)[idx], "suction": jnp.asarray(steps.suction)[idx],
-            "weight": jnp.asarray(row_weights(steps, config.bc.release_weight))[idx]}
-    model = MLP(config.bc.hidden, n + 1)
+            "dq": jnp.asarray(motion)[idx], "suction": jnp.asarray(steps.suction)[idx],
+            "weight": jnp.asarray(row_weights(steps, bc.release_weight))[idx]}
+    model = MLP(bc.hidden, n + 1)
     keys = seed_keys(range(config.seeds))
 
     def per_count(data, dq_norm, rows):
-        fitter = make_fit(model, bc_loss(model, n, dq_norm, config.bc.suction_weight), data["x"][0], config.bc.fit)
+        fitter = make_fit(model, bc_loss(model, n, dq_norm, bc.suction_weight), data["x"][0], bc.fit)
 
         def one(key):
             state = fitter.init(key)
-            return jax.lax.fori_loop(0, config.bc.fit.steps, lambda _, s: fitter.step(s, data, rows), state).params
+            return jax.lax.fori_loop(0, bc.fit.steps, lambda _, s: fitter.step(s, data, rows), state).params
 
         return jax.vmap(one)(keys)
 
@@ -217,23 +235,57 @@ def summarise(learner: str, outcomes: dict[str, np.ndarray], config: SweepConfig
             "min_demos": minimum_count(outcomes, config.counts, config.bootstrap)}
 
 
-def run(env, episodes: Sequence, config: SweepConfig) -> dict:
-    """Every learner's curve on `env` (joint_delta, the scene of `episodes`; its episode length is the
-    evaluation's), with wall and CPU times."""
+def reusable(previous: dict | None, learner: str, config: SweepConfig, demos: dict, episode_steps: int) -> dict | None:
+    """`learner`'s entry in `previous` (an earlier sweep result of the scene) if it was computed with
+    these settings: its own training config and the shared counts, seeds and evaluation
+    (SHARED_CONFIG), the same episode length and the same demonstration store (`demos`' sha256).
+    A setting the earlier result does not record must be at its default (the field was added later
+    with the behaviour it had before). Returned with "reused_from": the provenance it ran under."""
+    entry = (previous or {}).get("learners", {}).get(learner)
+    if entry is None:
+        return None
+    now, default = (to_json_safe(dataclasses.asdict(c)) for c in (config, SweepConfig()))
+    # Results before per-learner stores recorded one store for the file, the joint_delta learners'.
+    store = entry.get("demos", previous.get("demos", {}))
+    same = (all(_same(previous["config"].get(k), now[k], default[k]) for k in (*SHARED_CONFIG, OWN_CONFIG[learner]))
+            and previous.get("episode_steps") == episode_steps and store.get("sha256") == demos["sha256"])
+    if not same:
+        return None
+    origin = {k: previous[k] for k in ("git_rev", "created", "versions", "machine") if k in previous}
+    return {**entry, "demos": store, "reused_from": entry.get("reused_from", origin)}
+
+
+def _same(then, now, default) -> bool:
+    if isinstance(now, dict):
+        return (isinstance(then, dict) and set(then) <= set(now)
+                and all(_same(then[k], now[k], default[k]) if k in then else now[k] == default[k] for k in now))
+    return then == now
+
+
+def run(demos: Mapping[str, tuple], config: SweepConfig, reuse: Mapping[str, dict] | None = None) -> dict:
+    """Every learner's curve, with wall and CPU times. `demos`: {action space: (env, episodes)} for
+    the spaces of the learners (ACTION_SPACE), each env of the episodes' scene acting in that space
+    (its episode length is the evaluation's); `reuse`: {learner: entry} kept from an earlier sweep
+    (`reusable`) instead of trained."""
     out = {}
     for learner in config.learners:
+        if learner in (reuse or {}):
+            print(f"sweep {learner}: reusing the curve of {reuse[learner]['reused_from'].get('created')} (same settings)")
+            out[learner] = reuse[learner]
+            continue
+        env, episodes = demos[ACTION_SPACE[learner]]
         t0, c0 = time.perf_counter(), time.process_time()
         # The policies as their artifacts build them (the same identity): a shipped policy's
         # robustness curve then runs the grid program this one traced.
-        if learner == "mlp":
-            steps = demo_steps(episodes, config.bc.smoothing).transitions()  # the joint-motion regression's rows
-            params, _ = train_mlp(steps, config)
-            policy, _ = artifact.build("mlp", {"hidden": list(config.bc.hidden), "inputs": int(steps.obs.shape[1]),
-                                               "n_joints": int(steps.dq.shape[1]), "action_space": env.action_space,
-                                               "deadband": DEADBAND}, env)
-        else:
+        if learner == "dqn":
             params, trainer = train_dqn(env, demo_steps(episodes).transitions(), config)
             policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, config.dqn), env)
+        else:
+            bc = getattr(config, OWN_CONFIG[learner])
+            steps = demo_steps(episodes, bc.smoothing)
+            params, _ = train_mlp(steps, bc, config)
+            policy, _ = artifact.build("mlp", policy_config(bc.hidden, steps.obs.shape[1], steps.dq.shape[1],
+                                                            env.action_space, DEADBAND, bc.target), env)
         jax.block_until_ready(params)
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}
         n = len(config.counts) * config.seeds
@@ -243,7 +295,7 @@ def run(env, episodes: Sequence, config: SweepConfig) -> dict:
         outcomes = evaluate_grid(env, policy, params, config, timing)
         timing["eval_cpu_seconds"] = time.process_time() - c0
         print(f"sweep {learner}: evaluated in {timing['seconds']:.0f}s ({timing['eval_cpu_seconds']:.0f} CPU s)", flush=True)
-        out[learner] = {**summarise(learner, outcomes, config), "timing": timing,
+        out[learner] = {**summarise(learner, outcomes, config), "timing": timing, "action_space": env.action_space,
                         "per_rollout": {k: np.asarray(v).tolist() for k, v in outcomes.items() if k in STAGES}}
     return out
 
@@ -257,7 +309,7 @@ def figure(sweep: dict) -> Figure:
             counts = [row["n_demos"] for row in result["curve"]]
             rate = np.array([row[stage]["rate"] for row in result["curve"]])
             lo, hi = np.array([row[stage]["ci"] for row in result["curve"]]).T
-            line = ax.plot(counts, 100 * rate, marker="o", ms=3, label=learner.upper())[0]
+            line = ax.plot(counts, 100 * rate, marker="o", ms=3, label=NAMES[learner])[0]
             ax.fill_between(counts, 100 * lo, 100 * hi, color=line.get_color(), alpha=0.2)
         for level in (80, 100):
             ax.axhline(level, color="grey", lw=0.6, ls=":")
@@ -282,6 +334,6 @@ def table(sweep: dict) -> str:
             lo, hi = ("not reached" if v is None else str(v) for v in m["ci"])
             count = f"> {sweep['config']['counts'][-1]}" if m["count"] is None else str(m["count"])
             cells.append(f"{count} [{lo}, {hi}]")
-        lines.append(f"| {learner.upper()} | " + " | ".join(cells) + " |")
+        lines.append(f"| {NAMES[learner]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -19,7 +19,7 @@ from mjxbench.bench.stages import RL_DEMO_REQUIRE, collect, finished, run, stage
 from mjxbench.commands import collect_demos, finetune_flow_head, train_dqn, train_mlp
 from mjxbench.demos.expert import ExpertConfig
 from mjxbench.agents.dqn import DQNConfig
-from mjxbench.agents.mlp_bc import BCConfig, FitConfig
+from mjxbench.agents.mlp_bc import LABEL_MLP, BCConfig, FitConfig
 from mjxbench.bench.robustness import RobustnessConfig
 from mjxbench.bench.robustness_vla import VLARobustnessConfig
 from mjxbench.bench.sweep import SweepConfig
@@ -50,11 +50,8 @@ class MLPRow:
 # demos: 84% [71, 92] pickup), a 5-sample single pass keeps it (98% [90, 100]).
 TABLE1_MLP = MLPRow("joint_delta", BCConfig(smoothing=SmoothingConfig(window=5, passes=1)))
 # Ground: the joint_delta expert never inserts the panel (RL_DEMO_REQUIRE), and the lattice MLP on
-# its pickup demonstrations places on 0-5%; regressing the ee_delta label of ee_delta
-# demonstrations with a third layer and 6000 steps places (results/ground_place/). On desk's 100
-# ee_delta demonstrations (mlp_ee) it gives 100 / 94 / 94% against the joint-motion MLP's 72 / 0 / 0%
-# (50 test placements each).
-LABEL_MLP = BCConfig(target="label", hidden=(256, 256, 256), fit=FitConfig(steps=6000))
+# its pickup demonstrations places on 0-5%; the label MLP (mlp_bc.LABEL_MLP) on ee_delta
+# demonstrations places (results/ground_place/).
 GROUND_MLP = MLPRow("ee_delta", LABEL_MLP)
 TABLE1_SCENE = "desk"  # the paper's Table 1; Stage I on another scene gets its own table
 EXTRA_ROWS = ("mlp_ee",)  # Table 1's labelled extra rows, shipped as <scene>_<row> (not the scene's reference policy of the family)
@@ -116,8 +113,12 @@ def quick(args: Args) -> Args:
     return dataclasses.replace(
         args, **where, n_demos=8, n_demos_desk=4, n_demos_ground=4, eval_rollouts=4, ci_rollouts=2, scenes=("desk",),
         rl_scenes=("desk",),
-        sweep=dataclasses.replace(args.sweep, counts=(4, 8), seeds=2, eval_rollouts=4, bootstrap=200,
+        # Counts within Stage II's 4 quick desk demonstrations: the label learner's ee_delta store is that
+        # one (no collection of its own), and its 4 settings x 4 placements are the shape of
+        # desk_mlp_ee's quick robustness grid, one program for both.
+        sweep=dataclasses.replace(args.sweep, counts=(2, 4), seeds=2, eval_rollouts=4, bootstrap=200,
                                   bc=dataclasses.replace(args.sweep.bc, fit=tiny),
+                                  label=dataclasses.replace(args.sweep.label, fit=tiny),
                                   dqn=dataclasses.replace(args.sweep.dqn, offline_updates=100, steps_per_chunk=100)),
         robustness=dataclasses.replace(args.robustness, magnitudes=(0.0, 1.0, 2.0), eval_rollouts=4),
         robust_families=("mlp",), ablation=QUICK_DQN,
