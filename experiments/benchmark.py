@@ -21,7 +21,8 @@ images per scene (--n-demos-desk / --n-demos-ground). Every trainer's own main r
 defaults except what is set here; each writes its run under <runs>/, and its result JSON (config,
 seeds, git revision, versions, placement stream) is copied to <out>/table1/ (desk),
 <out>/table1_<scene>/ or <out>/table2/, after which <out>/README.md's tables are regenerated
-(python -m mjxbench.eval.report <out>). --reuse keeps a finished run of the same config.
+(python -m mjxbench.eval.report <out>). --reuse keeps a finished run of the same config, and a
+sweep learner's curve of the same settings and demonstrations (--stage sweep: one new learner trains alone).
 
 With --checkpoints DIR each trained policy (not the extra mlp_ee row) is shipped to
 DIR/<scene>_<family>/ by mjxbench.policies.reference.ship: its artifact, and an expected.json
@@ -30,7 +31,8 @@ does (the hull of that replay's interval and the --eval-rollouts-placement one).
 --quick: CI size (few demonstrations, short training, few rollouts); its numbers are no result.
 .ci/run runs it and tests/test_benchmark.py checks what it wrote. Its stages share compiled programs
 (see quick()): one desk env config, the ee_delta row trained on Stage II's image store, the
-robustness curves in the sweep's grid programs, the ablation's off arm Stage I's DQN run.
+robustness curves in the sweep's grid programs (the sweep's label MLP learns from that image store
+too, counts 2 and 4, and its grid is desk_mlp_ee's), the ablation's off arm Stage I's DQN run.
 """
 
 import tyro

@@ -1,7 +1,9 @@
 """The benchmark's stages beyond Tables 1 and 2, called by experiments/benchmark.py:
 
     --stage sweep       sample efficiency: success vs 10, 20, ..., 200 demonstrations per learner
-                        (mjxbench.bench.sweep), -> <out>/sweep/<scene>.{json,md,png} per scene of --rl-scenes
+                        (mjxbench.bench.sweep: the lattice MLP and the DQN on joint_delta stores, the
+                        label MLP on ee_delta ones), -> <out>/sweep/<scene>.{json,md,png} per scene of
+                        --rl-scenes; --reuse keeps the curves of learners whose settings and store match
     --stage robustness  success vs perturbation magnitude of the shipped policies in --policies (the RL
                         families of --robust-families and the VLA heads of --robustness-vla.policies,
                         mjxbench.bench.robustness_vla), and the DQN noise-injection ablation (Stage I's DQN, noise off and on; off reuses
