@@ -1,0 +1,51 @@
+"""Paired comparison of two evaluations on the same test placements (this directory's tables).
+
+    python results/flow_state/paired.py A.json B.json            # finetune_flow_head result.json files
+    python results/flow_state/paired.py CMP.json:1 CMP.json:2    # rows of a pretrain_flow_head comparison
+
+Two heads on the same placements are not independent Bernoulli samples, so beside each rate's Wilson
+interval it prints, per stage, the placements only A / only B succeeded on and the exact two-sided
+McNemar p-value (binomial test on those discordant pairs): the rates can overlap in their
+intervals while the pairs still separate the heads.
+"""
+
+import json
+import sys
+
+import numpy as np
+from scipy import stats
+
+from mjxbench.eval.stats import wilson_interval
+
+STAGES = ("pickup", "place", "align")
+
+
+def load(spec: str) -> tuple[str, dict]:
+    path, _, row = spec.partition(":")
+    payload = json.loads(open(path).read())
+    if row:
+        r = payload["rows"][int(row)]
+        return f"{path}:{row} ({r['method']}, {r['n_demos']} demos)", r["per_rollout"]
+    return path, payload["per_rollout"]
+
+
+def main(a_spec: str, b_spec: str) -> None:
+    (a_name, a), (b_name, b) = load(a_spec), load(b_spec)
+    print(f"A = {a_name}\nB = {b_name}")
+    for stage in STAGES:
+        x, y = np.asarray(a[stage], bool), np.asarray(b[stage], bool)
+        if x.shape != y.shape:
+            raise ValueError(f"{stage}: {x.size} vs {y.size} rollouts; compare evaluations on the same placements")
+        only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
+        p = stats.binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+        rates = []
+        for v in (x, y):
+            lo, hi = wilson_interval(int(v.sum()), v.size)
+            rates.append(f"{100 * v.mean():.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
+        print(f"{stage:6s} A {rates[0]:16s} B {rates[1]:16s} only A {only_a:2d} / only B {only_b:2d}  McNemar p={p:.3f}")
+    for v, name in ((a, "A"), (b, "B")):
+        print(f"median final distance {name}: {np.median(v['final_distance']):.3f} m")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
