@@ -77,7 +77,10 @@ class FlowHeadConfig:
     # observation tokens (what heads stored before this field had). "expert": also an MLP
     # embedding of it added to every noisy action token, so the action expert reads the state
     # directly, not only through attention over the prefix (or, with knowledge insulation,
-    # through trunk features the flow loss cannot shape).
+    # through trunk features the flow loss cannot shape). Off by default: on desk at the default
+    # run's budget (10 demos, 1000 x 32) it memorises the demos' states and places less (28 vs 50%,
+    # paired p=0.03); with 20 demos x batch 128 it places more (66 vs 50%, not separated):
+    # results/flow_state.
     state_path: str = "prefix"
     # With state_path "expert": octaves of a sin/cos encoding of the normalised state fed to that
     # MLP (frequencies pi * 2^k, k < state_octaves; 0: the state alone). A cm of cup motion is a

@@ -44,7 +44,8 @@ def main(a_spec: str, b_spec: str) -> None:
             rates.append(f"{100 * v.mean():.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
         print(f"{stage:6s} A {rates[0]:16s} B {rates[1]:16s} only A {only_a:2d} / only B {only_b:2d}  McNemar p={p:.3f}")
     for v, name in ((a, "A"), (b, "B")):
-        print(f"median final distance {name}: {np.median(v['final_distance']):.3f} m")
+        if "final_distance" in v:  # finetune_flow_head results record it, comparison rows do not
+            print(f"median final distance {name}: {np.median(v['final_distance']):.3f} m")
 
 
 if __name__ == "__main__":
