@@ -225,11 +225,14 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         longest = max(longest, max(frames.lengths))
         for method in args.methods:
             cfg = dataclasses.replace(args.finetune, lora_rank=args.lora_rank if method == "lora" else 0)
+            # The scene and store are in the meta (and the directory): without them a ground run in
+            # the out of a desk run resumed the desk heads as if trained (their checkpoints were complete).
             meta = {"trainer": "pretrain_flow_head/compare", "method": method, "n_demos": n,
+                    "scene": args.scene, "demos": str(ds.path),
                     "from": None if method == "scratch" else str(pretrained),
                     **{f"train.{k}": v for k, v in dataclasses.asdict(cfg).items()}}
             head, trained = _fit(variant, frames, None if method == "scratch" else norms, cfg,
-                                 args.out / "compare" / f"{method}_{n}", meta, args.data, args.demo_seed,
+                                 args.out / "compare" / f"{args.scene}_{method}_{n}", meta, args.data, args.demo_seed,
                                  base=None if method == "scratch" else base_head["model"])
             print(f"[compare] {method} n={n}: loss {trained.history[-1]['train_loss']:.4f}")
             heads.append(head)
