@@ -47,6 +47,18 @@ def test_expert_label_is_its_noiseless_intention(env, episodes):
     assert ex.intended_action(None, executed) is executed  # other policies: the executed action
 
 
+def test_same_seed_collects_the_same_episodes(env, episodes):
+    """The project's "same seed, same numbers" on one machine: a fresh collector (traced and
+    compiled again, or loaded from the cache) with the same config gives the same arrays bit for bit.
+    Holds per batch layout only: another batch size or host device count vectorises the rollouts
+    differently, and the float rounding this changes grows into other episodes."""
+    again = list(Collector(env, ex.make_expert(env, NOISY), config=CFG).episodes(2))
+    for a, b in zip(episodes, again, strict=True):
+        assert a.seed == b.seed and a.arrays.keys() == b.arrays.keys()
+        for k in a.arrays:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_carry_noise_perturbs_the_transport_only(env, episodes):
     """Carry noise widens the executed actions' noise while the piece is carried far from the
     target, never the label, and is off within quiet_radius, where the expert must meet its

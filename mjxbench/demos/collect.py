@@ -8,6 +8,13 @@ the largest joint move quantised to +/-step, suction changes first; ee_delta: th
 change scaled back to [-1, 1]). The policy's own action space records the expert's noiseless
 intention (`expert.intended_action`): its noise perturbs what is executed, for coverage, never
 the label. Episodes also store the suction state [command, attached] and the target pose.
+
+Bit-reproducible for a fixed seed, batch_size and host device count on one machine (also when a
+store resumes at another rollout index: an episode does not depend on its lane in the batch). Not
+across batch layouts: another per-device batch vectorises differently; the rounding that changes
+(1.5e-8 in the joints after one step; the cup quaternion, w = 0 at the start pose, may flip sign)
+grows into other episodes (other discrete actions after ~90 steps). Across machines XLA:CPU
+compiles for the host's ISA, so a store's checksum may differ there too.
 """
 
 from __future__ import annotations
