@@ -17,6 +17,7 @@ import numbers
 import os
 import pathlib
 import platform
+import re
 import subprocess
 import tempfile
 from collections.abc import Mapping
@@ -103,7 +104,9 @@ def package_versions() -> dict:
 
 
 def platform_info() -> dict:
-    """JAX backend and device, plus OS and CPU architecture; no hostname or user."""
+    """JAX backend and device, plus OS, CPU architecture, model and vector ISA; no hostname or user.
+    The CPU is recorded because XLA:CPU compiles for the host's instruction set: the same seed
+    collects bit-identical demonstrations on one machine, not across CPUs (mjxbench.demos.collect)."""
     devices = jax.devices()
     return {
         "backend": jax.default_backend(),
@@ -111,7 +114,23 @@ def platform_info() -> dict:
         "device_count": len(devices),
         "system": platform.system(),
         "machine": platform.machine(),
+        **cpu_info(),
     }
+
+
+def cpu_info() -> dict:
+    """{"cpu": model name, "cpu_isa": the widest of AVX-512 / AVX2 / AVX / SSE4.2 it has}, from
+    /proc/cpuinfo; {} where that file is absent (not Linux)."""
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    model = re.search(r"^model name\s*:\s*(.+)$", text, re.M)
+    flags = re.search(r"^flags\s*:\s*(.+)$", text, re.M)
+    have = set(flags.group(1).split()) if flags else set()
+    isa = next((name for flag, name in (("avx512f", "AVX512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4_2"))
+                if flag in have), None)
+    return {"cpu": model.group(1).strip() if model else None, "cpu_isa": isa}
 
 
 def to_json_safe(obj, where: str = "payload"):

@@ -257,6 +257,9 @@ def test_provenance_fields_present_and_json_serialisable():
     assert out["platform"]["backend"] == jax.default_backend()
     assert out["platform"]["device_kind"] == jax.devices()[0].device_kind
     assert {"device_count", "system", "machine"} <= set(out["platform"])
+    if pathlib.Path("/proc/cpuinfo").is_file():  # the ISA XLA:CPU compiled for decides bit-level results
+        assert out["platform"]["cpu_isa"] in {"AVX512", "AVX2", "AVX", "SSE4_2", None}
+        assert "cpu" in out["platform"]
     assert os.uname().nodename not in json.dumps(out)
     assert datetime.datetime.fromisoformat(out["created"]).utcoffset() == datetime.timedelta(0)
     assert json.loads(json.dumps(out, allow_nan=False)) == out
