@@ -3,6 +3,7 @@ and the committed format-1 RL artifacts (normalisers stored as .mean/.std) loadi
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import jax
@@ -64,13 +65,33 @@ def test_normalizer_floors_the_scale_of_both_statistics():
         Normalizer.fit(x, min_scale=0)
 
 
+_FORMAT_1_LEAVES = ((".center", ".mean"), (".scale", ".std"))  # format 2's leaf suffixes, format 1's
+
+
+def _as_format_1(src: Path, dst: Path) -> Path:
+    """A copy of the format-2 artifact `src` written as format 1 wrote it (the committed desk RL
+    checkpoints until session 8): normaliser leaves and fields named .mean/.std. The arrays are
+    stored by index, so params.npz and its sha256 are unchanged."""
+    shutil.copytree(src, dst)
+    meta = json.loads((dst / "artifact.json").read_text())
+    assert meta["format"] == "mjxbench.policy/2"
+    meta["format"] = "mjxbench.policy/1"
+    for leaf in meta["params"]["leaves"]:
+        for new, old in _FORMAT_1_LEAVES:
+            if leaf[0].endswith(new):
+                leaf[0] = leaf[0][: -len(new)] + old
+    meta["normalizers"] = {head: {"mean": f["center"], "std": f["scale"]} for head, f in meta["normalizers"].items()}
+    (dst / "artifact.json").write_text(json.dumps(meta))
+    return dst
+
+
 @pytest.mark.parametrize("name", ["desk_mlp", "desk_dqn", "desk_hrl"])
-def test_committed_format_1_artifact_loads_its_normalisers(name):
+def test_format_1_artifact_loads_its_normalisers(name, tmp_path):
     from mjxbench.envs import make
     from mjxbench.policies import load, read_spec
 
-    spec = read_spec(CHECKPOINTS / name)
-    assert spec.format == "mjxbench.policy/1", "re-exported: drop the format-1 rename and this test"
+    spec = read_spec(_as_format_1(CHECKPOINTS / name, tmp_path / name))
+    assert spec.format == "mjxbench.policy/1"
     _, params = load(spec.path, make("desk", action_space=spec.action_space))
     stored = json.loads((spec.path / "artifact.json").read_text())["normalizers"]
     loaded = {}
