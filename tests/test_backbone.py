@@ -195,6 +195,23 @@ def test_embeddings_deterministic_cached_and_padding_free(sentences):
     np.testing.assert_allclose(fresh[0], sentences[0], atol=1e-5)
 
 
+def test_tokenize_pads_to_length_buckets_itself_and_truncates_at_max_tokens():
+    # What the encoder relies on from the tokenizer, on tokenizers 0.x and 1.x alike: no padding of its
+    # own (the shipped tokenizer.json pads to 128), truncation at MAX_TOKENS keeping [SEP] (it says 128).
+    enc = text.load_minilm()
+    pick = [101, 4060, 2039, 1996, 5997, 1998, 2173, 2009, 2006, 1996, 3233, 102]  # [CLS] pick ... stand [SEP]
+    assert enc.tokenizer.encode(PICK).ids == pick
+    ids, mask = enc.tokenize([PICK, GOLDEN])
+    assert ids.shape == mask.shape == (2, 16) and ids.dtype == mask.dtype == np.int32
+    assert ids[0].tolist() == pick + [0] * 4 and mask[0].tolist() == [1] * 12 + [0] * 4
+    assert mask[1].sum() == 8 and ids[1, 7] == 102 and not ids[1, 8:].any()
+    ids, mask = enc.tokenize([PICK, "carefully " * 30 + PARAPHRASE])  # 41 tokens: the 48 bucket
+    assert ids.shape == (2, 48) and mask.sum(axis=1).tolist() == [12, 41]
+    ids, mask = enc.tokenize([PICK, "carefully " * 300])
+    assert ids.shape == (2, text.MAX_TOKENS) and mask[1].all()
+    assert ids[1, 0] == 101 and ids[1, -1] == 102 and (ids[1, 1:-1] == 5362).all()  # "carefully"
+
+
 def test_bad_instructions_raise():
     with pytest.raises(TypeError, match="wrap it"):
         text.embed_instructions(PICK)
@@ -211,7 +228,9 @@ def test_text_pack_stands_in_for_the_encoder(sentences, tmp_path):
     np.testing.assert_array_equal(np.stack([pack.embeddings[PICK], pack.embeddings[GOLDEN]]), sentences[[0, 3]])
     ids = np.unique(text.load_minilm().tokenize([GOLDEN])[0])
     np.testing.assert_array_equal(pack.word_rows(ids), text.load_minilm().word_rows(ids))
-    assert pack.tokenizer.encode(PICK).ids == text.load_minilm().tokenizer.encode(PICK).ids
+    # The pack's tokenizer is configured as the encoder's: unpadded, truncated at MAX_TOKENS.
+    for t in (PICK, "carefully " * 300):
+        assert pack.tokenizer.encode(t).ids == text.load_minilm().tokenizer.encode(t).ids
     unknown = np.unique(text.load_minilm().tokenize([UNRELATED])[0])
     with pytest.raises(ValueError, match="not in the text pack"):
         pack.word_rows(unknown)

@@ -73,7 +73,8 @@ def decode_subtask(cfg: FlowHeadConfig, tokens) -> list[str]:
     """Text of decoded subtask tokens (indices into the subtask vocabulary), one string per row."""
     vocab = subtask_vocabulary(cfg.subtasks)
     ids = vocab["ids"][np.asarray(tokens).reshape(-1, np.shape(tokens)[-1])]
-    return load_minilm().tokenizer.decode_batch([row.tolist() for row in ids], skip_special_tokens=True)
+    tokenizer = load_minilm().tokenizer  # tokenizers 1.x has no decode_batch
+    return [tokenizer.decode(row.tolist(), skip_special_tokens=True) for row in ids]
 
 
 class ReasonActHead(nn.Module):

@@ -176,7 +176,7 @@ def minilm_model_dir() -> Path:
 class TextEncoder:
     module: BertEncoder | None  # None: a text pack, which embeds only its own texts
     variables: dict
-    tokenizer: object  # tokenizers.Tokenizer
+    tokenizer: object  # encodes and decodes: tokenizers.CompiledTokenizer (>= 1.0) or Tokenizer (0.x)
     pack: Path | None = None
     embeddings: Mapping[str, np.ndarray] | None = None  # a pack's sentence embeddings by text
     word_ids: np.ndarray | None = None  # the word-embedding rows a pack holds (None: all)
@@ -203,7 +203,16 @@ class TextEncoder:
 
 
 def _tokenizer(tok):
-    # The shipped tokenizer.json pads everything to 128 and truncates at 128; we pad ourselves.
+    """The encoding tokenizer, padding off and truncation at MAX_TOKENS: the shipped tokenizer.json pads
+    everything to 128 and truncates at 128; we pad ourselves."""
+    if hasattr(tok, "compile"):
+        # tokenizers >= 1.0: a Tokenizer is only edited (padding and truncation are properties), and
+        # the CompiledTokenizer it compiles to encodes.
+        from tokenizers import Truncation
+
+        tok.padding = None
+        tok.truncation = Truncation(MAX_TOKENS)
+        return tok.compile()
     tok.no_padding()
     tok.enable_truncation(MAX_TOKENS)
     return tok
@@ -227,7 +236,10 @@ def load_minilm() -> TextEncoder:
 
 def write_text_pack(path: Path, texts: Sequence[str]) -> Path:
     """The installed encoder's outputs for `texts` (sentence embeddings, the word-embedding rows of
-    their tokens and the special ones, the tokenizer) as one .npz, a few hundred KiB."""
+    their tokens and the special ones, the shipped tokenizer.json) as one .npz, a few hundred KiB.
+
+    The pack holds tokenizer.json as shipped rather than the configured tokenizer's JSON: tokenizers 1.x
+    writes a format 0.x cannot read, and the machine that reads the pack may have either."""
     enc = load_minilm()
     if enc.module is None:
         raise ValueError(f"a text pack is written from the installed encoder; unset {TEXT_PACK_ENV} ({enc.pack})")
@@ -239,7 +251,8 @@ def write_text_pack(path: Path, texts: Sequence[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, texts=np.array(texts), embeddings=embed_instructions(texts), word_ids=rows,
-                        word_rows=table[rows], vocab_shape=np.array(table.shape), tokenizer=np.array(enc.tokenizer.to_str()))
+                        word_rows=table[rows], vocab_shape=np.array(table.shape),
+                        tokenizer=np.array((minilm_model_dir() / "tokenizer.json").read_text()))
     return path
 
 
