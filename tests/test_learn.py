@@ -1,5 +1,5 @@
 """mjxbench.learn: the one episode split and the one Normalizer the RL agents and the VLA heads share,
-and the committed format-1 RL artifacts (normalisers stored as .mean/.std) loading as the current format."""
+and format-1 RL artifacts (normalisers stored as .mean/.std) loading as the current format."""
 
 import dataclasses
 import json

@@ -43,8 +43,10 @@ from mjxbench.policies.core import identity_of
 
 FORMAT = "mjxbench.policy/2"
 # Leaf-path renames that make an artifact of an earlier format read as the current one. Format 1
-# (the committed checkpoints/desk_{mlp,dqn,hrl}) stored the RL agents' normalisers as .mean/.std:
-# the same numbers mjxbench.learn.normalize.Normalizer calls .center/.scale.
+# stored the RL agents' normalisers as .mean/.std: the same numbers mjxbench.learn.normalize.Normalizer
+# calls .center/.scale. Every committed checkpoint is format 2 (checkpoints/desk_{mlp,dqn,hrl} were
+# format 1 until re-exported); the rename serves format-1 artifacts that users still hold, and
+# tests/test_learn.py checks it on format-1 copies it writes of the committed desk artifacts.
 _LEAF_RENAMES = {"mjxbench.policy/1": ((".mean", ".center"), (".std", ".scale")), FORMAT: ()}
 META_FILE = "artifact.json"
 PARAMS_FILE = "params.npz"
