@@ -96,8 +96,9 @@ def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):
     assert set(result["learners"]) == set(cfg.learners) == {"mlp", "dqn", "mlp_label"}
     for name, learner in result["learners"].items():
         # Each learner on its own store: the label MLP on ee_delta demonstrations, the others on joint_delta.
-        assert learner["demos"]["count"] == max(cfg.counts) and learner["demos"]["action_space"] == sweep.ACTION_SPACE[name]
-        assert learner["action_space"] == sweep.ACTION_SPACE[name]
+        space = sweep.LEARNERS[name].action_space
+        assert learner["demos"]["count"] == max(cfg.counts) and learner["demos"]["action_space"] == space
+        assert learner["action_space"] == space
         assert [row["n_demos"] for row in learner["curve"]] == list(cfg.counts)
         for row, outcomes in zip(learner["curve"], learner["per_rollout"]["pickup"], strict=True):
             assert np.shape(outcomes) == (cfg.seeds, cfg.eval_rollouts)

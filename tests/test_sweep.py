@@ -72,7 +72,7 @@ def test_sweep_config_keeps_each_mlp_learner_on_its_target():
         sweep.SweepConfig(label=dataclasses.replace(LABEL_MLP, target="motion"))
     with pytest.raises(ValueError, match="unknown"):
         sweep.SweepConfig(learners=("mlp_ee",))
-    assert sweep.ACTION_SPACE["mlp_label"] == "ee_delta" and sweep.SweepConfig().label == LABEL_MLP
+    assert sweep.LEARNERS["mlp_label"].action_space == "ee_delta" and sweep.SweepConfig().label == LABEL_MLP
 
 
 def _previous(config: sweep.SweepConfig, sha: str = "abc") -> dict:

@@ -134,16 +134,16 @@ def sweep_scene(args, scene: str) -> list[pathlib.Path]:
     path = args.out / "sweep" / f"{scene}.json"
     previous = json.loads(path.read_text()) if args.reuse and path.is_file() else None
     demos, stores, reuse = {}, {}, {}
-    for space in sorted({sweep.ACTION_SPACE[learner] for learner in config.learners}):
+    for space in sorted({sweep.LEARNERS[learner].action_space for learner in config.learners}):
         env = make(scene, action_space=space, perturbation="paper", episode_steps=steps)
         store, require = sweep_store(args, scene, space, n)
         episodes, info = load_demos(env, store, n)
         demos[space], stores[space] = (env, episodes), {"demos": info, "demo_require": require}
     for learner in config.learners:
-        kept = sweep.reusable(previous, learner, config, stores[sweep.ACTION_SPACE[learner]]["demos"], steps)
+        kept = sweep.reusable(previous, learner, config, stores[sweep.LEARNERS[learner].action_space]["demos"], steps)
         if kept is not None:
             reuse[learner] = kept
-    learners = {name: {**entry, **stores[sweep.ACTION_SPACE[name]]}
+    learners = {name: {**entry, **stores[sweep.LEARNERS[name].action_space]}
                 for name, entry in sweep.run(demos, config, reuse).items()}
     payload = {"scene": scene, "episode_steps": steps, "learners": learners, "machine": machine_load(),
                "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
@@ -151,8 +151,9 @@ def sweep_scene(args, scene: str) -> list[pathlib.Path]:
                **provenance(config)}
     offline = (f"; the DQN trains its offline phase only ({config.dqn.offline_updates} updates, no online "
                f"interaction)" if "dqn" in config.learners else "")
-    sources = "; ".join(f"{', '.join(sweep.NAMES[m] for m in config.learners if sweep.ACTION_SPACE[m] == space)}: "
-                        f"{space} demonstrations reaching {stores[space]['demo_require']}" for space in stores)
+    sources = "; ".join(
+        ", ".join(sweep.LEARNERS[m].title for m in config.learners if sweep.LEARNERS[m].action_space == space)
+        + f": {space} demonstrations reaching {stores[space]['demo_require']}" for space in stores)
     title = (f"Fewest demonstrations reaching each threshold ({scene}; {sources}; "
              f"{config.seeds} seeds x {config.eval_rollouts} test placements per count, counts "
              f"{config.counts[0]}..{config.counts[-1]}, {steps}-step episodes{offline}; "

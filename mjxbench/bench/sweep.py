@@ -49,11 +49,21 @@ from mjxbench.policies import artifact
 from mjxbench.provenance import to_json_safe
 from mjxbench.sharding import batch_sharding
 
-LEARNERS = ("mlp", "dqn", "mlp_label")
-# The action space of each learner's demonstrations, and the one its policy acts in.
-ACTION_SPACE = {"mlp": "joint_delta", "dqn": "joint_delta", "mlp_label": "ee_delta"}
-NAMES = {"mlp": "MLP", "dqn": "DQN", "mlp_label": "MLP (label)"}  # tables and legends
-OWN_CONFIG = {"mlp": "bc", "dqn": "dqn", "mlp_label": "label"}  # each learner's field of SweepConfig
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """A swept learner, keyed in LEARNERS by the name SweepConfig.learners and the results use."""
+
+    title: str  # in tables and legends
+    action_space: str  # of its demonstrations, and the one its policy acts in
+    config: str  # its own field of SweepConfig, which --reuse compares beside SHARED_CONFIG
+
+
+LEARNERS = {
+    "mlp": Learner("MLP", "joint_delta", "bc"),
+    "dqn": Learner("DQN", "joint_delta", "dqn"),
+    "mlp_label": Learner("MLP (label)", "ee_delta", "label"),
+}
 SHARED_CONFIG = ("counts", "seeds", "eval_rollouts", "eval_seed", "bootstrap")  # every learner's
 THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
 DEADBAND = mlp_command.Args.deadband  # the MLP's joint_delta deadband: Stage I's (train_mlp.py's default)
@@ -65,7 +75,7 @@ class SweepConfig:
     seeds: int = 3  # training seeds per count
     eval_rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
     eval_seed: int = 0  # seed of the test placement stream
-    learners: tuple[str, ...] = LEARNERS
+    learners: tuple[str, ...] = tuple(LEARNERS)
     # Stage I's MLP (5-sample single-pass smoothing of the lattice motion) at a sweep budget.
     bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
     # The offline phase at Stage I's selected alpha (results/table1/desk_dqn.json: 1.0).
@@ -247,7 +257,8 @@ def reusable(previous: dict | None, learner: str, config: SweepConfig, demos: di
     now, default = (to_json_safe(dataclasses.asdict(c)) for c in (config, SweepConfig()))
     # Results before per-learner stores recorded one store for the file, the joint_delta learners'.
     store = entry.get("demos", previous.get("demos", {}))
-    same = (all(_same(previous["config"].get(k), now[k], default[k]) for k in (*SHARED_CONFIG, OWN_CONFIG[learner]))
+    keys = (*SHARED_CONFIG, LEARNERS[learner].config)
+    same = (all(_same(previous["config"].get(k), now[k], default[k]) for k in keys)
             and previous.get("episode_steps") == episode_steps and store.get("sha256") == demos["sha256"])
     if not same:
         return None
@@ -264,7 +275,7 @@ def _same(then, now, default) -> bool:
 
 def run(demos: Mapping[str, tuple], config: SweepConfig, reuse: Mapping[str, dict] | None = None) -> dict:
     """Every learner's curve, with wall and CPU times. `demos`: {action space: (env, episodes)} for
-    the spaces of the learners (ACTION_SPACE), each env of the episodes' scene acting in that space
+    the learners' action spaces (LEARNERS), each env of the episodes' scene acting in that space
     (its episode length is the evaluation's); `reuse`: {learner: entry} kept from an earlier sweep
     (`reusable`) instead of trained."""
     out = {}
@@ -273,7 +284,7 @@ def run(demos: Mapping[str, tuple], config: SweepConfig, reuse: Mapping[str, dic
             print(f"sweep {learner}: reusing the curve of {reuse[learner]['reused_from'].get('created')} (same settings)")
             out[learner] = reuse[learner]
             continue
-        env, episodes = demos[ACTION_SPACE[learner]]
+        env, episodes = demos[LEARNERS[learner].action_space]
         t0, c0 = time.perf_counter(), time.process_time()
         # The policies as their artifacts build them (the same identity): a shipped policy's
         # robustness curve then runs the grid program this one traced.
@@ -281,7 +292,7 @@ def run(demos: Mapping[str, tuple], config: SweepConfig, reuse: Mapping[str, dic
             params, trainer = train_dqn(env, demo_steps(episodes).transitions(), config)
             policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, config.dqn), env)
         else:
-            bc = getattr(config, OWN_CONFIG[learner])
+            bc = getattr(config, LEARNERS[learner].config)
             steps = demo_steps(episodes, bc.smoothing)
             params, _ = train_mlp(steps, bc, config)
             policy, _ = artifact.build("mlp", policy_config(bc.hidden, steps.obs.shape[1], steps.dq.shape[1],
@@ -309,7 +320,7 @@ def figure(sweep: dict) -> Figure:
             counts = [row["n_demos"] for row in result["curve"]]
             rate = np.array([row[stage]["rate"] for row in result["curve"]])
             lo, hi = np.array([row[stage]["ci"] for row in result["curve"]]).T
-            line = ax.plot(counts, 100 * rate, marker="o", ms=3, label=NAMES[learner])[0]
+            line = ax.plot(counts, 100 * rate, marker="o", ms=3, label=LEARNERS[learner].title)[0]
             ax.fill_between(counts, 100 * lo, 100 * hi, color=line.get_color(), alpha=0.2)
         for level in (80, 100):
             ax.axhline(level, color="grey", lw=0.6, ls=":")
@@ -334,6 +345,6 @@ def table(sweep: dict) -> str:
             lo, hi = ("not reached" if v is None else str(v) for v in m["ci"])
             count = f"> {sweep['config']['counts'][-1]}" if m["count"] is None else str(m["count"])
             cells.append(f"{count} [{lo}, {hi}]")
-        lines.append(f"| {NAMES[learner]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {LEARNERS[learner].title} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
