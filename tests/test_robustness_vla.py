@@ -64,3 +64,41 @@ def test_rerun_rows_refuses_what_is_not_a_shipped_rl_policy():
     for row in ("desk_pi0", "desk_dqn_noise_on", "ground_mlp9"):  # a VLA head, an ablation arm, not shipped
         with pytest.raises(ValueError, match=rf"--rows \['{row}'\] are not shipped RL policies"):
             robustness.rerun_rows(robustness.RowsArgs(rows=(row,), out=committed, policies=CHECKPOINTS))
+
+
+def test_rerun_rows_source_takes_the_ablation_arms_from_another_stage_output(tmp_path):
+    """--source: the arms' rows and training records replace the committed ones, the other rows stay."""
+    import json
+    import shutil
+
+    from mjxbench.bench import robustness
+
+    committed = pathlib.Path(__file__).resolve().parents[1] / "results" / "robustness"
+    out, source = tmp_path / "out", tmp_path / "source"
+    shutil.copytree(committed, out)
+    source.mkdir()
+    summary = json.loads((committed / "robustness.json").read_text())
+    arms = ("desk_dqn_noise_off", "desk_dqn_noise_on")
+    # A stage output holding only the arms, as benchmark.py --stage robustness with no shipped policy writes it.
+    ablation = {n: {**summary["ablation"][n], "train_seconds": 1.5} for n in arms}
+    (source / "robustness.json").write_text(json.dumps({**summary, "policies": list(arms), "ablation": ablation}))
+    for name in arms:
+        row = json.loads((committed / f"{name}.json").read_text())
+        row["place"][2] = {**row["place"][2], "rate": 0.5, "successes": 25}  # the 1x cell, changed
+        (source / f"{name}.json").write_text(json.dumps(row))
+    others = {p.name: p.read_bytes() for p in out.glob("*.json") if p.stem not in (*arms, "robustness")}
+
+    robustness.rerun_rows(robustness.RowsArgs(rows=arms, out=out, policies=CHECKPOINTS, source=source))
+    merged = json.loads((out / "robustness.json").read_text())
+    assert merged["policies"] == summary["policies"] and merged["config"] == summary["config"]
+    assert {n: merged["ablation"][n]["train_seconds"] for n in arms} == dict.fromkeys(arms, 1.5)
+    assert set(merged["rows_from"]) == set(arms)
+    for name in arms:
+        assert json.loads((out / f"{name}.json").read_text())["place"][2]["successes"] == 25
+        assert [line for line in (out / "robustness.md").read_text().splitlines() if line.startswith(f"| {name} |")][0] \
+            .split(" | ")[3] == f"{json.loads((committed / f'{name}.json').read_text())['pickup'][2]['rate'] * 100:.0f} / 50"
+    assert {p.name: p.read_bytes() for p in out.glob("*.json") if p.stem not in (*arms, "robustness")} == others
+    # Rows of another protocol (here: another seed) would not compare with the table's.
+    (source / "robustness.json").write_text(json.dumps({**summary, "config": {**summary["config"], "seed": 1}}))
+    with pytest.raises(ValueError, match="would not compare"):
+        robustness.rerun_rows(robustness.RowsArgs(rows=arms, out=out, policies=CHECKPOINTS, source=source))

@@ -56,12 +56,15 @@ def policy_env(path, config: RobustnessConfig, max_steps: int | None = None):
 
 
 def curve_result(spec, path, steps: int, config: RobustnessConfig, outcomes: dict, timing: dict) -> dict:
-    """A curve's result from `outcomes` ({outcome: [magnitudes, rollouts]}): rate blocks per stage."""
+    """A curve's result from `outcomes` ({outcome: [magnitudes, rollouts]}): rate blocks per stage and
+    the per-placement outcomes behind them (rows on the same placements compare paired, e.g. the
+    ablation's arms)."""
     return {
         "policy": spec.family, "scene": spec.scene, "artifact": str(path), "max_steps": steps,
         "magnitudes": list(config.magnitudes), "eval_rollouts": config.eval_rollouts,
         **{stage: [rate_with_ci(np.asarray(row, bool)) for row in outcomes[stage]] for stage in STAGES},
         "peak_force": [float(np.mean(row)) for row in outcomes["peak_force"]],
+        "per_rollout": {stage: [np.asarray(row, bool).tolist() for row in outcomes[stage]] for stage in STAGES},
         "timing": timing,
     }
 
@@ -125,18 +128,23 @@ def table(curves: dict[str, dict]) -> str:
 class RowsArgs:
     """python -m mjxbench.bench.robustness --rows ground_mlp: (re-)evaluate shipped RL policies' rows of an
     existing <out>/robustness.json (its magnitudes, placements, seed) and redraw robustness.{md,png},
-    the other rows kept (a retrained or newly shipped policy without rerunning the whole stage)."""
+    the other rows kept (a retrained or newly shipped policy without rerunning the whole stage).
+    With --source, the rows are taken from another robustness stage's output instead of evaluated:
+    the ablation's arms, which only the stage trains (benchmark.py --stage robustness --out elsewhere
+    with no shipped policies selected), join the committed table without re-evaluating its other rows."""
 
     rows: tuple[str, ...]  # directory names of shipped RL policies under --policies (new ones become rows)
     out: pathlib.Path = pathlib.Path("results/robustness")
     policies: pathlib.Path = pathlib.Path("checkpoints")
+    source: pathlib.Path | None = None  # a robustness output (robustness.json and rows) of the same magnitudes, placements, seed
 
 
 def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
-    from mjxbench.bench import robustness_vla
     from mjxbench.provenance import machine_load, provenance, write_result_json
 
     summary = json.loads((args.out / "robustness.json").read_text())
+    if args.source is not None:
+        return copy_rows(args, summary)
     config = RobustnessConfig(**{**summary["config"], "magnitudes": tuple(summary["config"]["magnitudes"])})
     vla = summary["vla"]["policies"]
     unknown = [n for n in args.rows if n in vla or n in summary.get("ablation", {})
@@ -149,8 +157,34 @@ def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
     for name in args.rows:
         payload = {**curve(args.policies / name, config), "machine": machine_load(), **provenance(config)}
         written.append(write_result_json(args.out / f"{name}.json", payload))
-    heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in vla}
-    return written + robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows)
+    return written + redraw(args, summary)
+
+
+def redraw(args: RowsArgs, summary: dict, ablation: dict | None = None, provenance: dict | None = None) -> list[pathlib.Path]:
+    from mjxbench.bench import robustness_vla
+
+    heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in summary["vla"]["policies"]}
+    return robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows, ablation=ablation,
+                                   provenance=provenance)
+
+
+def copy_rows(args: RowsArgs, summary: dict) -> list[pathlib.Path]:
+    """--source: --rows' JSONs from another stage output (the same protocol), and its training
+    record of those that are ablation arms, into --out; the summary notes where they came from."""
+    from mjxbench.provenance import write_result_json
+
+    source = json.loads((args.source / "robustness.json").read_text())
+    if source["config"] != summary["config"]:
+        raise ValueError(f"{args.source / 'robustness.json'}'s protocol {source['config']} is not "
+                         f"{args.out / 'robustness.json'}'s {summary['config']}: its rows would not compare")
+    missing = [n for n in args.rows if n not in source["policies"]]
+    if missing:
+        raise ValueError(f"--rows {missing} are not rows of {args.source / 'robustness.json'} ({source['policies']})")
+    written = [write_result_json(args.out / f"{n}.json", json.loads((args.source / f"{n}.json").read_text()))
+               for n in args.rows]
+    ablation = {n: source["ablation"][n] for n in args.rows if n in source.get("ablation", {})}
+    origin = {key: source[key] for key in ("benchmark", "created", "git_rev", "machine", "wall_seconds", "cpu_seconds")}
+    return written + redraw(args, summary, ablation, {n: origin for n in args.rows})
 
 
 if __name__ == "__main__":

@@ -96,8 +96,7 @@ def curve(path, config: robustness.RobustnessConfig) -> dict:
               f"({timing['magnitude_seconds'][-1]:.0f}s)", flush=True)
     timing.update(wall_seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
     outcomes = {k: np.stack([r[k] for r in rows]) for k in (*STAGES, "peak_force")}
-    return {**robustness.curve_result(spec, path, steps, config, outcomes, timing),
-            "per_rollout": {stage: [np.asarray(r[stage]).tolist() for r in rows] for stage in STAGES}}
+    return robustness.curve_result(spec, path, steps, config, outcomes, timing)
 
 
 def curves(paths: dict[str, pathlib.Path], config: robustness.RobustnessConfig, vla: VLARobustnessConfig,
@@ -135,13 +134,20 @@ def note(curves_by_name: dict[str, dict], vla_names, seed: int) -> str:
 
 
 def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict,
-             rl_rows: tuple[str, ...] = ()) -> list[pathlib.Path]:
+             rl_rows: tuple[str, ...] = (), ablation: dict | None = None,
+             provenance: dict | None = None) -> list[pathlib.Path]:
     """Rewrite <out>/robustness.{json,md,png} with `vla_curves` and the RL rows `rl_rows` (their
-    <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists."""
+    <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists; `ablation`
+    ({arm: training record}) replaces those arms' records, `provenance` ({row: where it was made})
+    is kept under the summary's "rows_from"."""
     from mjxbench.bench.stages import write
 
     out = pathlib.Path(out)
     summary = json.loads((out / "robustness.json").read_text())
+    if ablation:
+        summary["ablation"] = {**summary.get("ablation", {}), **ablation}
+    if provenance:
+        summary["rows_from"] = {**summary.get("rows_from", {}), **provenance}
     names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_curves]
     # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
     ablation = [n for n in names if n in summary.get("ablation", {})]

@@ -2,6 +2,7 @@
 
     python results/flow_state/paired.py A.json B.json            # finetune_flow_head result.json files
     python results/flow_state/paired.py CMP.json:1 CMP.json:2    # rows of a pretrain_flow_head comparison
+    python results/flow_state/paired.py R.json@2 R2.json@2       # robustness curves at magnitude 2x
 
 Two heads on the same placements are not independent Bernoulli samples, so beside each rate's Wilson
 interval it prints, per stage, the placements only A / only B succeeded on and the exact two-sided
@@ -21,8 +22,13 @@ STAGES = ("pickup", "place", "align")
 
 
 def load(spec: str) -> tuple[str, dict]:
+    spec, _, magnitude = spec.partition("@")
     path, _, row = spec.partition(":")
     payload = json.loads(open(path).read())
+    if magnitude:
+        # A robustness curve holds a list of rollouts per magnitude.
+        m = [float(x) for x in payload["magnitudes"]].index(float(magnitude))
+        return f"{path} at {magnitude}x", {stage: payload["per_rollout"][stage][m] for stage in STAGES}
     if row:
         r = payload["rows"][int(row)]
         return f"{path}:{row} ({r['method']}, {r['n_demos']} demos)", r["per_rollout"]
