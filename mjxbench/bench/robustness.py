@@ -160,12 +160,12 @@ def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
     return written + redraw(args, summary)
 
 
-def redraw(args: RowsArgs, summary: dict, ablation: dict | None = None, provenance: dict | None = None) -> list[pathlib.Path]:
+def redraw(args: RowsArgs, summary: dict, arm_training: dict | None = None, rows_from: dict | None = None) -> list[pathlib.Path]:
     from mjxbench.bench import robustness_vla
 
     heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in summary["vla"]["policies"]}
-    return robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows, ablation=ablation,
-                                   provenance=provenance)
+    return robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows, arm_training=arm_training,
+                                   rows_from=rows_from)
 
 
 def copy_rows(args: RowsArgs, summary: dict) -> list[pathlib.Path]:

@@ -134,20 +134,20 @@ def note(curves_by_name: dict[str, dict], vla_names, seed: int) -> str:
 
 
 def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict,
-             rl_rows: tuple[str, ...] = (), ablation: dict | None = None,
-             provenance: dict | None = None) -> list[pathlib.Path]:
+             rl_rows: tuple[str, ...] = (), arm_training: dict | None = None,
+             rows_from: dict | None = None) -> list[pathlib.Path]:
     """Rewrite <out>/robustness.{json,md,png} with `vla_curves` and the RL rows `rl_rows` (their
-    <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists; `ablation`
-    ({arm: training record}) replaces those arms' records, `provenance` ({row: where it was made})
-    is kept under the summary's "rows_from"."""
+    <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists; `arm_training`
+    ({ablation arm: training record}) replaces those arms' records, `rows_from` ({row: where it was
+    made}) is kept under the summary's "rows_from"."""
     from mjxbench.bench.stages import write
 
     out = pathlib.Path(out)
     summary = json.loads((out / "robustness.json").read_text())
-    if ablation:
-        summary["ablation"] = {**summary.get("ablation", {}), **ablation}
-    if provenance:
-        summary["rows_from"] = {**summary.get("rows_from", {}), **provenance}
+    if arm_training:
+        summary["ablation"] = {**summary.get("ablation", {}), **arm_training}
+    if rows_from:
+        summary["rows_from"] = {**summary.get("rows_from", {}), **rows_from}
     names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_curves]
     # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
     ablation = [n for n in names if n in summary.get("ablation", {})]
