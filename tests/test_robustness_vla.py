@@ -102,3 +102,26 @@ def test_rerun_rows_source_takes_the_ablation_arms_from_another_stage_output(tmp
     (source / "robustness.json").write_text(json.dumps({**summary, "config": {**summary["config"], "seed": 1}}))
     with pytest.raises(ValueError, match="would not compare"):
         robustness.rerun_rows(robustness.RowsArgs(rows=arms, out=out, policies=CHECKPOINTS, source=source))
+
+
+def test_re_evaluating_one_head_keeps_the_other_vla_rows_as_vla_rows(tmp_path):
+    """add_rows with one head's new curve: the table's other heads stay VLA rows (listed, last, described)."""
+    import json
+    import shutil
+
+    committed = pathlib.Path(__file__).resolve().parents[1] / "results" / "robustness"
+    out = tmp_path / "out"
+    shutil.copytree(committed, out)
+    before = json.loads((committed / "robustness.json").read_text())
+    heads = before["vla"]["policies"]
+    assert len(heads) >= 2, "the committed table should hold several VLA heads"
+    new_name = heads[0]
+    new = json.loads((committed / f"{new_name}.json").read_text())
+
+    robustness_vla.add_rows(out, {new_name: new}, {"evaluated": [new_name]})
+    after = json.loads((out / "robustness.json").read_text())
+    assert after["vla"]["policies"] == sorted(heads) and after["vla"]["evaluated"] == [new_name]
+    assert after["policies"] == before["policies"]
+    lines = [line for line in (out / "robustness.md").read_text().splitlines() if line.startswith("| ")]
+    assert {line.split(" | ")[0][2:] for line in lines[-len(heads):]} == set(heads)  # the VLA heads come last
+    assert all(name in (out / "robustness.md").read_text().split("VLA rows (")[1].split(";")[0] for name in heads)

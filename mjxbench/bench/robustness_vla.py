@@ -1,6 +1,6 @@
 """Robustness of the shipped VLA heads: their rows of the success-vs-perturbation-magnitude curves.
 
-    python -m mjxbench.bench.robustness_vla [--out results/robustness] [--vla.policies desk_pi0 ground_pi05]
+    python -m mjxbench.bench.robustness_vla [--out results/robustness] [--vla.policies desk_pi0 ground_openvla]
         [--vla.eval-rollouts 50] [--robustness.magnitudes 0 0.5 1 1.5 2]
 
 A VLA head renders two cameras per control step, so its rows cost far more than the RL ones and
@@ -45,7 +45,7 @@ VLA_FAMILIES = LEARNED["flow"][0]
 @dataclasses.dataclass(frozen=True)
 class VLARobustnessConfig:
     # Shipped heads (directory names under --policies); the best per scene at 1x (Table 2).
-    policies: tuple[str, ...] = ("desk_pi0", "ground_pi05")
+    policies: tuple[str, ...] = ("desk_pi0", "ground_openvla")
     eval_rollouts: int | None = None  # test placements per magnitude; None: the RL rows' (--robustness.eval-rollouts)
 
     def __post_init__(self):
@@ -139,7 +139,8 @@ def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict
     """Rewrite <out>/robustness.{json,md,png} with `vla_curves` and the RL rows `rl_rows` (their
     <out>/<name>.json, e.g. a newly shipped policy's) added to the rows it lists; `arm_training`
     ({ablation arm: training record}) replaces those arms' records, `rows_from` ({row: where it was
-    made}) is kept under the summary's "rows_from"."""
+    made}) is kept under the summary's "rows_from". The table's other VLA rows (its summary's
+    vla.policies) stay VLA rows, so re-evaluating one head keeps the others beside it."""
     from mjxbench.bench.stages import write
 
     out = pathlib.Path(out)
@@ -148,16 +149,18 @@ def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict
         summary["ablation"] = {**summary.get("ablation", {}), **arm_training}
     if rows_from:
         summary["rows_from"] = {**summary.get("rows_from", {}), **rows_from}
-    names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_curves]
+    kept_vla = [n for n in summary.get("vla", {}).get("policies", ()) if n not in vla_curves]
+    vla_rows = {n: json.loads((out / f"{n}.json").read_text()) for n in kept_vla} | vla_curves
+    names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_rows]
     # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
     ablation = [n for n in names if n in summary.get("ablation", {})]
     ordered = [n for n in names if n not in ablation] + ablation
-    rows = {n: json.loads((out / f"{n}.json").read_text()) for n in ordered} | vla_curves
+    rows = {n: json.loads((out / f"{n}.json").read_text()) for n in ordered} | vla_rows
     config = summary["config"]
-    summary.update(policies=sorted(rows), vla=summary_extra)
+    summary.update(policies=sorted(rows), vla={**summary_extra, "policies": sorted(vla_rows)})
     title = (f"Success vs perturbation magnitude ({config['eval_rollouts']} test placements per magnitude; 1x = the "
              f"'{config['perturbation']}' range the policies were trained on)")
-    md = title + "\n\n" + robustness.table(rows) + note(rows, vla_curves, config["seed"])
+    md = title + "\n\n" + robustness.table(rows) + note(rows, vla_rows, config["seed"])
     return write(out, "robustness", summary, md, robustness.figure(rows))
 
 
@@ -182,7 +185,7 @@ def main(args: Args) -> list[pathlib.Path]:
     t0, c0 = time.perf_counter(), time.process_time()
     machine = machine_load()
     rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)
-    extra = {"policies": sorted(rows), "machine": machine,
+    extra = {"evaluated": sorted(rows), "machine": machine,
              "wall_seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
              "command": artifact.default_command(), **provenance(args)}
     return add_rows(args.out, rows, extra)
