@@ -17,11 +17,14 @@ Stages (``--stages``, each resumable; rerun the same command after a crash):
   (zero-shot) on the same test placements in one program; write the comparison JSON.
 
 ``--init PATH`` (an artifact or policy checkpoint of a pretrained head) skips pretraining.
-Fine-tuned heads keep the pretrained head's normalisers (the corpus spans the paper scenes'
-ranges); heads from scratch fit theirs on their own demonstrations. ``--refit-norms`` fits the
-fine-tuned heads' normalisers on their demonstrations too, as ``finetune_flow_head.py --from`` does:
-for a head trained on the other paper scene (cross-scene transfer, e.g. ``--init
-checkpoints/desk_pi0 --scene ground``), whose normalisers span that scene's ranges only.
+Fine-tuned heads keep the pretrained head's normalisers; heads from scratch fit theirs on their own
+demonstrations. ``--refit-norms`` fits the fine-tuned heads' normalisers on their demonstrations too,
+as ``finetune_flow_head.py --from`` does. Use it where the pretrained normalisers do not span the
+scene's ranges:
+- a head trained on the other paper scene (cross-scene transfer, e.g. ``--init checkpoints/desk_pi0
+  --scene ground``);
+- ``checkpoints/pretrained_pi05`` on ground. Its 12-episode corpus puts ground's end-effector heights at
+  up to 2.2 normalised units (results/pretrain/README.md).
 The comparison is also written as a markdown table beside the JSON (same name, ``.md``).
 """
 
