@@ -163,8 +163,8 @@ def rerun_rows(args: RowsArgs) -> list[pathlib.Path]:
 def redraw(args: RowsArgs, summary: dict, arm_training: dict | None = None, rows_from: dict | None = None) -> list[pathlib.Path]:
     from mjxbench.bench import robustness_vla
 
-    heads = {n: json.loads((args.out / f"{n}.json").read_text()) for n in summary["vla"]["policies"]}
-    return robustness_vla.add_rows(args.out, heads, summary["vla"], rl_rows=args.rows, arm_training=arm_training,
+    # No new VLA curves: add_rows keeps the summary's VLA heads from their JSONs in --out.
+    return robustness_vla.add_rows(args.out, {}, summary["vla"], rl_rows=args.rows, arm_training=arm_training,
                                    rows_from=rows_from)
 
 
