@@ -8,7 +8,10 @@ embeddings of its subtask texts' tokens. `mjxbench.vla.text.write_text_pack` wri
 the tokenizer, as one .npz of a few hundred KiB; on the device `MJXBENCH_TEXT_PACK=<file>` makes
 the package read it instead of the encoder, and any other text is refused there. This checks that
 the pack gives every instruction's embedding and the subtask vocabulary bit for bit as the
-installed encoder does.
+installed encoder does. The instructions are the built-in tasks' and those of the generated task
+corpus (`--corpus.*`: pass what experiments/pretrain_flow_head.py will generate on the device;
+the default packs 8 tasks per family, session 11's corpus, whose first tasks are those of any
+smaller corpus of the same seed).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import tyro
 import mjxbench  # noqa: F401
 import numpy as np
 
+from mjxbench.scenes.corpus import CorpusConfig, generate_tasks
 from mjxbench.scenes.tasks import BUILTIN_TASKS
 from mjxbench.vla import data as vdata
 from mjxbench.vla import text
@@ -29,16 +33,18 @@ from mjxbench.vla import text
 @dataclasses.dataclass(frozen=True)
 class Args:
     out: pathlib.Path = pathlib.Path(".gpu/vla/text_pack.npz")
+    corpus: CorpusConfig = CorpusConfig(tasks_per_family=8)
 
 
-def instructions() -> list[str]:
-    return sorted({task.instruction for task in BUILTIN_TASKS})
+def instructions(corpus: CorpusConfig) -> list[str]:
+    return sorted({task.instruction for task in BUILTIN_TASKS}) + sorted(
+        {task.instruction for task in generate_tasks(corpus)})
 
 
-def check(path: pathlib.Path) -> None:
+def check(path: pathlib.Path, corpus: CorpusConfig) -> None:
     pack = text.load_text_pack(path)
-    reference = text.embed_instructions(instructions())
-    copy = np.stack([pack.embeddings[t] for t in instructions()])
+    reference = text.embed_instructions(instructions(corpus))
+    copy = np.stack([pack.embeddings[t] for t in instructions(corpus)])
     if not np.array_equal(copy, reference):
         raise AssertionError(f"text pack embeddings differ from the encoder's by {np.abs(copy - reference).max()}")
     ids = np.unique([i for e in text.load_minilm().tokenizer.encode_batch(list(vdata.SUBTASKS)) for i in e.ids])
@@ -47,9 +53,9 @@ def check(path: pathlib.Path) -> None:
 
 
 def main(args: Args) -> pathlib.Path:
-    path = text.write_text_pack(args.out, instructions() + list(vdata.SUBTASKS))
-    check(path)
-    print(f"wrote {path} ({path.stat().st_size / 2**10:.0f} KiB): {len(instructions())} instructions and "
+    path = text.write_text_pack(args.out, instructions(args.corpus) + list(vdata.SUBTASKS))
+    check(path, args.corpus)
+    print(f"wrote {path} ({path.stat().st_size / 2**10:.0f} KiB): {len(instructions(args.corpus))} instructions and "
           f"{len(vdata.SUBTASKS)} subtask texts, bit for bit as the installed encoder")
     return path
 

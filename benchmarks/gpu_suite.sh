@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU rows of benchmarks/RESULTS.md in one lent-GPU call (issue 10, item 6; issue 12, item 7).
 #
-#   bash benchmarks/gpu_suite.sh [suite | collect2 | table2 SCENE:VARIANT... | paper|paper1|paper2 [benchmark.py flags]]
+#   bash benchmarks/gpu_suite.sh [suite | collect2 | table2 SCENE:VARIANT... | pretrain | compare SCENE... |
+#                                 paper|paper1|paper2 [benchmark.py flags]]
 #
 # The device tool sends the session's checkout plus the ignored paths named in `carry` (64 MiB per
 # call: with the wheels, move the VLA checkpoints' params.npz out of the checkout meanwhile). The
@@ -17,7 +18,10 @@
 # heads in that order (each collects its scene's store if missing; a head a call stopped is trained
 # again by the next call on the warm machine, the stores and finished heads kept). collect2: the stores only, then DQN throughput.
 # suite: env physics throughput, a real DQN training run with thousands of envs, the evaluator on
-# 1000 rollouts, trainer throughput. paper: experiments/benchmark.py at the paper's protocol
+# 1000 rollouts, trainer throughput. pretrain: the generated task corpus, then the pretrained head's
+# artifact into $OUT/pretrained (PRETRAIN: experiments/pretrain_flow_head.py flags of both stages).
+# compare desk ground: the few-shot comparison (scratch / full / LoRA) from the artifact INIT (carried,
+# e.g. the pretrain call's $OUT/pretrained), one JSON per scene into $OUT (COMPARE: its flags). paper: experiments/benchmark.py at the paper's protocol
 # (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
 # under `timeout`, so a call stopped at its limit still returns what finished; the whole call stays
 # under SUITE_SECONDS (default 560, below the device's 600 s per command). $OUT comes back with at
@@ -102,9 +106,22 @@ case $part in
     done
     archive 2
     ;;
+  pretrain)
+    pre=(python3 experiments/pretrain_flow_head.py --out "$RUNS/pretrain" ${PRETRAIN:-})
+    step corpus $((END - SECONDS - ${PRETRAIN_SECONDS:-200})) "${pre[@]}" --stages corpus
+    cp "$RUNS/pretrain/corpus/tally.json" "$OUT/corpus_tally.json" 2>/dev/null
+    step pretrain $((END - SECONDS - 10)) "${pre[@]}" --stages pretrain --artifact "$OUT/pretrained"
+    ;;
+  compare)
+    for scene in "${@:2}"; do
+      step "compare $scene" $((END - SECONDS - 10)) python3 experiments/pretrain_flow_head.py --stages compare \
+        --out "$RUNS/pretrain" --init "${INIT:?INIT: the pretrained artifact}" --scene "$scene" ${COMPARE:-} \
+        --result "$OUT/${scene}_compare.json"
+    done
+    ;;
   paper) paper all "${@:2}" ;;
   paper1) paper 1 "${@:2}" ;;
   paper2) paper 2 "${@:2}" ;;
-  *) log "unknown part $part (suite, collect2, table2, paper, paper1, paper2)"; exit 2 ;;
+  *) log "unknown part $part (suite, collect2, table2, pretrain, compare, paper, paper1, paper2)"; exit 2 ;;
 esac
 log "done"

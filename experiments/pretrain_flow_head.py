@@ -3,6 +3,8 @@
     python experiments/pretrain_flow_head.py --out runs/pretrain \
         --artifact checkpoints/pretrained_pi05 --result results/pretrain/desk_pi05.json
 
+(``checkpoints/pretrained_pi05``'s own command, a GPU's worth of corpus, is in results/pretrain/README.md.)
+
 Stages (``--stages``, each resumable; rerun the same command after a crash):
 
 - ``corpus``: generate the task families (`mjxbench.scenes.corpus`, desk and ground held out) and
@@ -23,8 +25,9 @@ as ``finetune_flow_head.py --from`` does. Use it where the pretrained normaliser
 scene's ranges:
 - a head trained on the other paper scene (cross-scene transfer, e.g. ``--init checkpoints/desk_pi0
   --scene ground``);
-- ``checkpoints/pretrained_pi05`` on ground. Its 12-episode corpus puts ground's end-effector heights at
-  up to 2.2 normalised units (results/pretrain/README.md).
+- a head pretrained on a corpus without the ur5e families. The 12-episode panda corpus of
+  sessions 5-10 put ground's end-effector heights at up to 2.2 normalised units; the shipped
+  32-task head spans both scenes (results/pretrain/README.md).
 The comparison is also written as a markdown table beside the JSON (same name, ``.md``).
 """
 
@@ -45,6 +48,7 @@ import numpy as np
 
 from mjxbench.commands.collect_demos import Args as CollectArgs
 from mjxbench.commands.collect_demos import collect_to_store
+from mjxbench.commands.finetune_flow_head import Head
 from mjxbench.learn import state as ckpt
 from mjxbench.learn.loop import run_cli
 from mjxbench.learn.normalize import Normalizer
@@ -80,9 +84,10 @@ class Args:
     per_task: int = 2
     image_size: int = 64
     collect_max_steps: int = 200
+    # The scripted expert of the corpus and of the comparison's demonstrations alike.
     expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
     variant: Literal["pi0", "pi05", "openvla"] = "pi05"
-    horizon: int = 10  # chunk length of pi0 / pi05 (openvla predicts 1)
+    head: Head = Head()  # the head's form (finetune_flow_head's --head.*: chunk 10, state path, ...)
     pretrain: TrainConfig = TrainConfig(steps=1500)
     init: pathlib.Path | None = None  # a pretrained head (artifact or policy checkpoint): skip pretraining
     artifact: pathlib.Path | None = None  # where the pretrained head's artifact goes; None: <out>/pretrain/artifact
@@ -138,8 +143,8 @@ def stage_corpus(args: Args) -> list[dict]:
 
 
 def build_variant(args: Args):
-    overrides = {} if args.variant == "openvla" else {"horizon": args.horizon}
-    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.wrist_force), **overrides)
+    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.wrist_force),
+                        **args.head.overrides(args.variant))
 
 
 def replan_every(args: Args) -> int:
@@ -207,7 +212,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
         restored, base_head, base_meta = restore_policy(pretrained, expect_variant=args.variant)
         if restored.config.horizon != variant.config.horizon:
             raise ValueError(f"{pretrained} holds a head with a {restored.config.horizon}-step chunk, this run builds "
-                             f"{variant.config.horizon}; pass the --horizon it was pretrained with")
+                             f"{variant.config.horizon}; pass the --head.horizon it was pretrained with")
         # Heads from scratch take the pretrained head's form too (e.g. a pi05 stored before subtask text),
         # so every row of the comparison is the same head.
         variant = restored
@@ -215,9 +220,9 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     if max(args.n_demos) > n_max:
         raise ValueError(f"--n-demos {args.n_demos} asks for more than --collect-demos {n_max} demonstrations")
     # Every count uses the first n of one store, so the 5 demos are among the 20.
+    collect = CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps, image_size=args.image_size)
     store = CollectArgs(scene=args.scene, n_demos=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
-                        collect=CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps,
-                                              image_size=args.image_size))
+                        expert=args.expert, collect=collect)
     ds = Dataset(collect_to_store(store))
     norms = None if base_head is None or args.refit_norms else (base_head["state_norm"], base_head["action_norm"])
     conditions = [{"method": "pretrained (zero-shot)", "n_demos": 0}]

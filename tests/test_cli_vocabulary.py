@@ -12,7 +12,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 COMMANDS = ("collect_demos", "evaluate", "train_mlp", "train_dqn", "finetune_flow_head")  # mjxbench.commands
-SCRIPTS = ("benchmark", "quickstart", "ship_policy", "serve_policy", "train_brax", "teleop")  # experiments/ only
+SCRIPTS = ("benchmark", "quickstart", "ship_policy", "serve_policy", "train_brax", "teleop", "pretrain_flow_head")  # experiments/ only
 # A field spelled like the left side names what the vocabulary calls the right side.
 SYNONYMS = {
     "n": "n_demos", "num_demos": "n_demos", "demos_desk": "n_demos_desk", "demos_ground": "n_demos_ground",

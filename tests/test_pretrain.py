@@ -1,6 +1,8 @@
 """Pretraining plumbing: corpus frames put back to back; a shipped head artifact restores for fine-tuning."""
 
 import dataclasses
+import pathlib
+import runpy
 
 import jax
 import numpy as np
@@ -55,3 +57,14 @@ def test_a_head_artifact_restores_as_a_fine_tuning_base(tmp_path):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(CheckpointError, match="holds a 'pi05' head but this run is --variant pi0"):
         restore_policy(path, expect_variant="pi0")
+
+
+def test_pretrain_script_builds_the_head_its_flags_name():
+    # The corpus head takes finetune_flow_head's --head.* (e.g. the action-expert state path), and
+    # heads from scratch in its compare stage take that form too.
+    script = runpy.run_path(str(pathlib.Path(__file__).parents[1] / "experiments" / "pretrain_flow_head.py"),
+                            run_name="pretrain_flow_head")
+    default = script["build_variant"](script["Args"]())
+    assert (default.config.horizon, default.config.state_path) == (10, "prefix")
+    expert = script["build_variant"](script["Args"](head=script["Head"](state_path="expert", state_octaves=6)))
+    assert (expert.config.horizon, expert.config.state_path, expert.config.state_octaves) == (10, "expert", 6)
