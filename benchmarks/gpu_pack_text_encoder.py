@@ -41,10 +41,10 @@ def instructions(corpus: CorpusConfig) -> list[str]:
         {task.instruction for task in generate_tasks(corpus)})
 
 
-def check(path: pathlib.Path, corpus: CorpusConfig) -> None:
+def check(path: pathlib.Path, names: list[str]) -> None:
     pack = text.load_text_pack(path)
-    reference = text.embed_instructions(instructions(corpus))
-    copy = np.stack([pack.embeddings[t] for t in instructions(corpus)])
+    reference = text.embed_instructions(names)
+    copy = np.stack([pack.embeddings[t] for t in names])
     if not np.array_equal(copy, reference):
         raise AssertionError(f"text pack embeddings differ from the encoder's by {np.abs(copy - reference).max()}")
     ids = np.unique([i for e in text.load_minilm().tokenizer.encode_batch(list(vdata.SUBTASKS)) for i in e.ids])
@@ -53,9 +53,10 @@ def check(path: pathlib.Path, corpus: CorpusConfig) -> None:
 
 
 def main(args: Args) -> pathlib.Path:
-    path = text.write_text_pack(args.out, instructions(args.corpus) + list(vdata.SUBTASKS))
-    check(path, args.corpus)
-    print(f"wrote {path} ({path.stat().st_size / 2**10:.0f} KiB): {len(instructions(args.corpus))} instructions and "
+    names = instructions(args.corpus)
+    path = text.write_text_pack(args.out, names + list(vdata.SUBTASKS))
+    check(path, names)
+    print(f"wrote {path} ({path.stat().st_size / 2**10:.0f} KiB): {len(names)} instructions and "
           f"{len(vdata.SUBTASKS)} subtask texts, bit for bit as the installed encoder")
     return path
 

@@ -21,8 +21,8 @@
 # 1000 rollouts, trainer throughput. pretrain: the generated task corpus, then the pretrained head's
 # artifact into $OUT/pretrained (PRETRAIN: experiments/pretrain_flow_head.py flags of both stages).
 # compare desk ground: the few-shot comparison (scratch / full / LoRA) from the artifact INIT (carried,
-# e.g. the pretrain call's $OUT/pretrained), one JSON per scene into $OUT (COMPARE: its flags). paper: experiments/benchmark.py at the paper's protocol
-# (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
+# e.g. the pretrain call's $OUT/pretrained), one JSON per scene into $OUT (COMPARE: its flags).
+# paper: experiments/benchmark.py at the paper's protocol (paper1 / paper2: one stage). Every step writes its JSON/log under $OUT as it goes and runs
 # under `timeout`, so a call stopped at its limit still returns what finished; the whole call stays
 # under SUITE_SECONDS (default 560, below the device's 600 s per command). $OUT comes back with at
 # most 8 files, so the step logs go to one suite.log.

@@ -210,9 +210,11 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     base_head, base_meta = None, {}
     if args.evaluate or set(args.methods) - {"scratch"}:
         restored, base_head, base_meta = restore_policy(pretrained, expect_variant=args.variant)
-        if restored.config.horizon != variant.config.horizon:
-            raise ValueError(f"{pretrained} holds a head with a {restored.config.horizon}-step chunk, this run builds "
-                             f"{variant.config.horizon}; pass the --head.horizon it was pretrained with")
+        asked = args.head.overrides(args.variant)
+        differ = {k: getattr(restored.config, k) for k, v in asked.items() if getattr(restored.config, k) != v}
+        if differ:
+            raise ValueError(f"{pretrained} holds a head with {differ}, this run builds "
+                             f"{ {k: asked[k] for k in differ} }; pass the --head.* it was pretrained with")
         # Heads from scratch take the pretrained head's form too (e.g. a pi05 stored before subtask text),
         # so every row of the comparison is the same head.
         variant = restored

@@ -59,12 +59,26 @@ def test_a_head_artifact_restores_as_a_fine_tuning_base(tmp_path):
         restore_policy(path, expect_variant="pi0")
 
 
-def test_pretrain_script_builds_the_head_its_flags_name():
-    # The corpus head takes finetune_flow_head's --head.* (e.g. the action-expert state path), and
-    # heads from scratch in its compare stage take that form too.
+def test_pretrain_script_builds_the_head_its_flags_name_and_refuses_another_pretrained_form(tmp_path):
+    # The corpus head takes finetune_flow_head's --head.* (e.g. the action-expert state path); the
+    # compare stage's heads all take the pretrained head's form, so flags naming another are refused
+    # before any demonstration is collected.
     script = runpy.run_path(str(pathlib.Path(__file__).parents[1] / "experiments" / "pretrain_flow_head.py"),
                             run_name="pretrain_flow_head")
-    default = script["build_variant"](script["Args"]())
+    Args, Head = script["Args"], script["Head"]
+    default = script["build_variant"](Args())
     assert (default.config.horizon, default.config.state_path) == (10, "prefix")
-    expert = script["build_variant"](script["Args"](head=script["Head"](state_path="expert", state_octaves=6)))
+    expert = script["build_variant"](Args(head=Head(state_path="expert", state_octaves=6)))
     assert (expert.config.horizon, expert.config.state_path, expert.config.state_octaves) == (10, "expert", 6)
+
+    variant = make_variant("pi05", **TINY)
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), Normalizer.identity(vdata.STATE_DIM),
+                              Normalizer.identity(7))
+    save_policy(tmp_path / "policy", 1, variant, head, {"scene": "desk", "image_size": 32, "wrist_size": 32,
+                                                       "backbone": "efficientnet_lite0", "replan_every": 4})
+    with pytest.raises(ValueError, match=r"holds a head with \{'state_path': 'prefix'\}.*--head"):
+        script["stage_compare"](Args(head=Head(horizon=8, state_path="expert"), out=tmp_path / "out"),
+                                tmp_path / "policy")
+    with pytest.raises(ValueError, match=r"holds a head with \{'horizon': 8\}"):
+        script["stage_compare"](Args(out=tmp_path / "out"), tmp_path / "policy")
+    assert not (tmp_path / "out").exists()
