@@ -94,6 +94,7 @@ class Args:
     scene: str = "desk"  # the paper scene of the fine-tuning comparison
     n_demos: tuple[int, ...] = (5, 10, 20)
     collect_demos: int = 20  # demonstrations collected for the comparison (each count takes the first n)
+    collect_batch: int = 10  # episodes collected at once (a GPU collects the paper's 200 ground demos 50 at a time)
     methods: tuple[Literal["scratch", "full", "lora"], ...] = METHODS
     finetune: TrainConfig = TrainConfig(steps=500)
     lora_rank: int = 16
@@ -222,7 +223,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
     if max(args.n_demos) > n_max:
         raise ValueError(f"--n-demos {args.n_demos} asks for more than --collect-demos {n_max} demonstrations")
     # Every count uses the first n of one store, so the 5 demos are among the 20.
-    collect = CollectConfig(batch_size=min(n_max, 10), max_steps=args.collect_max_steps, image_size=args.image_size)
+    collect = CollectConfig(batch_size=min(n_max, args.collect_batch), max_steps=args.collect_max_steps, image_size=args.image_size)
     store = CollectArgs(scene=args.scene, n_demos=n_max, out=args.out / f"{args.scene}{n_max}", perturbation="paper",
                         expert=args.expert, collect=collect)
     ds = Dataset(collect_to_store(store))
