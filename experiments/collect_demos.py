@@ -8,7 +8,9 @@
 mistakes and pauses (mjxbench.demos.operator); its episodes record the executed actions.
 
 Interrupt it at any time: rerunning the same command continues after the last complete episode,
-and the store never holds a half-written episode that a reader would accept.
+and the store never holds a half-written episode that a reader would accept. It may continue with
+another --collect.batch-size (or on other devices): meta.json's provenance records each session's
+arguments, git revision, versions and devices (mjxbench.demos.dataset).
 """
 
 import tyro

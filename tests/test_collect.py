@@ -149,5 +149,8 @@ def test_store_resumes_where_it_stopped(tmp_path):
     assert len(ds) == 3
     assert [(ep.seed, ep["obs/joints"].sum()) for ep in ds][:2] == first
     assert ds[2].seed > ds[1].seed
+    # Each session's batch size is provenance, not part of the config that must match to resume.
+    assert [(p["first_index"], p["config"]["collect"]["batch_size"]) for p in ds.provenance] == [(0, 2), (2, 2)]
+    assert "batch_size" not in ds.config
     with pytest.raises(ValueError, match="scene|config"):
         collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "scene": "ground", "n_demos": 4}))

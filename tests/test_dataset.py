@@ -17,6 +17,7 @@ from mjxbench.demos.dataset import (
     load_episode,
 )
 from mjxbench.demos.export import LeRobotExportConfig, export_lerobot, export_rlds
+from mjxbench.provenance import provenance
 
 N_JOINTS = 7
 SCENE = "desk"
@@ -197,6 +198,29 @@ def test_reopen_with_other_setup_raises(store):
             w.write(make_episode(9, images=False))
         with pytest.raises(ValueError, match="does not match the store's scene"):
             w.write(Episode(**{**_kw(make_episode(9)), "scene": "ground"}))
+
+
+def test_provenance_is_recorded_per_session_and_is_not_the_resume_key(store, tmp_path):
+    """How a store was collected is provenance, not config: one written 2 at a time resumes 3 at a
+    time. meta.json keeps both: one entry per session that committed episodes, in order, each with
+    the index of its first episode (episode i: the last entry with first_index <= i)."""
+    with EpisodeWriter(tmp_path, SCENE, CONFIG, provenance=provenance({"batch_size": 2})) as w:
+        w.write(make_episode(0, images=False))
+        w.write(make_episode(1, images=False))
+    with EpisodeWriter(tmp_path, SCENE, CONFIG, provenance=provenance({"batch_size": 3})) as w:
+        assert w.completed == [0, 1]
+        w.write(make_episode(2, images=False))
+    with EpisodeWriter(tmp_path, SCENE, CONFIG, provenance=provenance({"batch_size": 4})):
+        pass  # a session that commits nothing records nothing
+    d = Dataset(tmp_path)
+    assert len(d) == 3 and d.config == CONFIG
+    assert [(p["first_index"], p["config"]["batch_size"]) for p in d.provenance] == [(0, 2), (2, 3)]
+    assert d.provenance[0]["platform"]["device_count"] >= 1 and d.provenance[0]["git_rev"]
+    assert json.loads((tmp_path / "meta.json").read_text())["provenance"] == list(d.provenance)
+    # A store without provenance (written before it existed, or by a writer given none) still reads.
+    path, _ = store
+    assert "provenance" not in json.loads((path / "meta.json").read_text())
+    assert Dataset(path).provenance == ()
 
 
 def _fresh(tmp_path, n=2):

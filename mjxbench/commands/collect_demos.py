@@ -16,6 +16,7 @@ from mjxbench.demos.dataset import Dataset, EpisodeWriter
 from mjxbench.demos.expert import ExpertConfig, make_expert
 from mjxbench.demos.operator import PRESETS, OperatorConfig, make_operator
 from mjxbench.envs import make
+from mjxbench.provenance import provenance
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -46,7 +47,9 @@ def collect_to_store(args: Args) -> Path:
     policy, params, source = demo_source(args, env)
     collector = Collector(env, policy, params, args.collect)
     config = {**scene_config(env, args.collect), **source}
-    with EpisodeWriter(args.out, args.scene, config) as writer:
+    # The batch size and devices only change how the episodes were collected, not what they hold:
+    # provenance, so a store collected 10 at a time resumes 50 at a time (e.g. on a GPU).
+    with EpisodeWriter(args.out, args.scene, config, provenance=provenance(args)) as writer:
         done = len(writer.completed)
         # Rollout indices are the episodes' seeds: continue after the last stored one.
         start = Dataset(args.out)[-1].seed + 1 if done else 0

@@ -2,7 +2,7 @@
 
 Layout of a store directory::
 
-    meta.json             dataset level: format, schema_version, scene, config, count
+    meta.json             dataset level: format, schema_version, scene, config, count, provenance
     index.jsonl           one JSON line per *completed* episode (file, sha256, length, shapes, ...)
     episode_000123.npz    np.savez_compressed: the arrays, "__meta__" (JSON str), "__sha256__"
     .lock                 flock'ed by the one EpisodeWriter that may append
@@ -18,6 +18,15 @@ commit record: readers look at nothing else, so a leftover temp file, an episode
 an index line, or a torn last index line are never accepted; a resumed `EpisodeWriter` deletes
 them and rewrites those episodes. ``meta.json``'s count is rewritten after each commit; it may
 lag the index by the last episode after a crash (the writer repairs it), never lead it.
+
+Config and provenance. ``config`` is what the episodes depend on and the resume key: a writer
+with another config refuses the store. ``provenance`` is how they were collected (batch size,
+devices, code and library versions: `mjxbench.provenance.provenance`), which may change between
+sessions of one store (collected 10 at a time on a CPU, resumed 50 at a time on a GPU), so it is
+never compared. It is a list with one entry per writing session that committed episodes, each
+entry the session's provenance plus ``first_index``, the store index of its first episode:
+episode i was collected by the last entry with ``first_index <= i``. Stores written before
+provenance existed, or by writers given none, have no ``provenance`` key.
 """
 
 from __future__ import annotations
@@ -410,13 +419,17 @@ class EpisodeWriter:
     """Appends episodes to a store, resuming an interrupted collection.
 
     ``EpisodeWriter(path, scene, config)`` creates the store or reopens it; reopening with a
-    different scene or config raises ValueError listing the differences. On open it removes
+    different scene or config raises ValueError listing the differences. ``provenance`` (a
+    JSON-able dict, e.g. `mjxbench.provenance.provenance` of the collection's arguments) says how
+    this session collects; it is appended to meta.json's provenance list just before the
+    session's first episode is committed, and is not part of the resume key. On open it removes
     leftover temp files, episode files without an index line, and a torn last index line, so
     ``completed`` lists exactly the committed episode indices and ``next_index`` the next one.
     One writer per store at a time (an flock on ``.lock``, released when the process dies).
     """
 
-    def __init__(self, path, scene: str, config: Mapping[str, Any] | Any):
+    def __init__(self, path, scene: str, config: Mapping[str, Any] | Any,
+                 provenance: Mapping[str, Any] | None = None):
         if not isinstance(scene, str) or not scene:
             raise TypeError(f"scene must be a non-empty str, got {scene!r}")
         self.path = Path(path)
@@ -424,6 +437,10 @@ class EpisodeWriter:
         self.config = _to_json(config, "config")
         if not isinstance(self.config, dict):
             raise TypeError(f"config must be a dict or dataclass, got {type(config).__name__}")
+        # Pending until this session's first commit: a session that writes nothing records nothing.
+        self._session = None if provenance is None else _to_json(provenance, "provenance")
+        if self._session is not None and not isinstance(self._session, dict):
+            raise TypeError(f"provenance must be a dict, got {type(provenance).__name__}")
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock = open(self.path / LOCK_FILE, "a")
         try:
@@ -442,8 +459,10 @@ class EpisodeWriter:
 
     def _open(self) -> None:
         meta_path = self.path / META_FILE
+        self._provenance = []
         if meta_path.exists():
             meta = _read_meta(self.path)
+            self._provenance = list(meta.get("provenance", []))
             diffs = []
             if meta["scene"] != self.scene:
                 diffs.append(f"scene: store has {meta['scene']!r}, writer got {self.scene!r}")
@@ -482,6 +501,8 @@ class EpisodeWriter:
             "config": self.config,
             "count": len(self._entries),
         }
+        if self._provenance:
+            meta["provenance"] = self._provenance
         _atomic_write_bytes(
             self.path / META_FILE, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
         )
@@ -519,6 +540,12 @@ class EpisodeWriter:
                     "one store holds one schema"
                 )
         index = self.next_index
+        if self._session is not None:
+            # Recorded before the commit, so a crash cannot credit this session's first episode to
+            # the previous entry; an entry whose episode never committed is superseded by the next.
+            self._provenance.append({**self._session, "first_index": index})
+            self._session = None
+            self._write_meta()
         members, sha = _encode(episode)
         final = self.path / episode_filename(index)
         fd, tmp = tempfile.mkstemp(dir=self.path, prefix=final.name + ".", suffix=".tmp")
@@ -579,6 +606,8 @@ class Dataset:
         meta = _read_meta(self.path)
         self.scene: str = meta["scene"]
         self.config: dict = meta["config"]
+        # How the episodes were collected, one entry per session (module docstring); () if unrecorded.
+        self.provenance: tuple[dict, ...] = tuple(meta.get("provenance", ()))
         if _entries is None:
             _entries, _ = _read_index(self.path)
             if meta["count"] > len(_entries):
