@@ -123,6 +123,11 @@ def table(curves: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n\n(pickup % / place %; intervals in the JSON)"
 
 
+def load_rows(out: pathlib.Path, names) -> dict[str, dict]:
+    """{name: its row, <out>/<name>.json} for each of `names`, in their order."""
+    return {n: json.loads((out / f"{n}.json").read_text()) for n in names}
+
+
 
 @dataclasses.dataclass(frozen=True)
 class RowsArgs:
@@ -180,8 +185,7 @@ def copy_rows(args: RowsArgs, summary: dict) -> list[pathlib.Path]:
     missing = [n for n in args.rows if n not in source["policies"]]
     if missing:
         raise ValueError(f"--rows {missing} are not rows of {args.source / 'robustness.json'} ({source['policies']})")
-    written = [write_result_json(args.out / f"{n}.json", json.loads((args.source / f"{n}.json").read_text()))
-               for n in args.rows]
+    written = [write_result_json(args.out / f"{n}.json", row) for n, row in load_rows(args.source, args.rows).items()]
     ablation = {n: source["ablation"][n] for n in args.rows if n in source.get("ablation", {})}
     origin = {key: source[key] for key in ("benchmark", "created", "git_rev", "machine", "wall_seconds", "cpu_seconds")}
     return written + redraw(args, summary, ablation, {n: origin for n in args.rows})

@@ -150,12 +150,12 @@ def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict
     if rows_from:
         summary["rows_from"] = {**summary.get("rows_from", {}), **rows_from}
     kept_vla = [n for n in summary.get("vla", {}).get("policies", ()) if n not in vla_curves]
-    vla_rows = {n: json.loads((out / f"{n}.json").read_text()) for n in kept_vla} | vla_curves
+    vla_rows = robustness.load_rows(out, kept_vla) | vla_curves
     names = [n for n in sorted({*summary["policies"], *rl_rows}) if n not in vla_rows]
     # The md's order: the shipped RL policies, the ablation's arms, then the VLA heads.
     ablation = [n for n in names if n in summary.get("ablation", {})]
     ordered = [n for n in names if n not in ablation] + ablation
-    rows = {n: json.loads((out / f"{n}.json").read_text()) for n in ordered} | vla_rows
+    rows = robustness.load_rows(out, ordered) | vla_rows
     config = summary["config"]
     summary.update(policies=sorted(rows), vla={**summary_extra, "policies": sorted(vla_rows)})
     title = (f"Success vs perturbation magnitude ({config['eval_rollouts']} test placements per magnitude; 1x = the "
@@ -180,8 +180,7 @@ def main(args: Args) -> list[pathlib.Path]:
         raise ValueError(f"{args.out}/robustness.json's rows use magnitudes {summary['config']['magnitudes']}, seed "
                          f"{summary['config']['seed']}; pass the same (--robustness.magnitudes, --robustness.seed)")
     if args.redraw:
-        return add_rows(args.out, {n: json.loads((args.out / f"{n}.json").read_text()) for n in args.vla.policies},
-                        summary["vla"])
+        return add_rows(args.out, robustness.load_rows(args.out, args.vla.policies), summary["vla"])
     t0, c0 = time.perf_counter(), time.process_time()
     machine = machine_load()
     rows = curves(heads(args.policies, args.vla.policies), args.robustness, args.vla, args.out, machine)
