@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -48,59 +48,6 @@ from mjxbench.eval.stats import rate_with_ci
 from mjxbench.policies import artifact
 from mjxbench.provenance import to_json_safe
 from mjxbench.sharding import batch_sharding
-
-
-@dataclasses.dataclass(frozen=True)
-class Learner:
-    """A swept learner, keyed in LEARNERS by the name SweepConfig.learners and the results use."""
-
-    title: str  # in tables and legends
-    action_space: str  # of its demonstrations, and the one its policy acts in
-    config: str  # its own field of SweepConfig, which --reuse compares beside SHARED_CONFIG
-
-
-LEARNERS = {
-    "mlp": Learner("MLP", "joint_delta", "bc"),
-    "dqn": Learner("DQN", "joint_delta", "dqn"),
-    "mlp_label": Learner("MLP (label)", "ee_delta", "label"),
-}
-SHARED_CONFIG = ("counts", "seeds", "eval_rollouts", "eval_seed", "bootstrap")  # every learner's
-THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
-DEADBAND = mlp_command.Args.deadband  # the MLP's joint_delta deadband: Stage I's (train_mlp.py's default)
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepConfig:
-    counts: tuple[int, ...] = tuple(range(10, 201, 10))  # the paper's increments of 10
-    seeds: int = 3  # training seeds per count
-    eval_rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
-    eval_seed: int = 0  # seed of the test placement stream
-    learners: tuple[str, ...] = tuple(LEARNERS)
-    # Stage I's MLP (5-sample single-pass smoothing of the lattice motion) at a sweep budget.
-    bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
-    # The offline phase at Stage I's selected alpha (results/table1/desk_dqn.json: 1.0).
-    dqn: DQNConfig = DQNConfig(offline_updates=1000, online_iterations=0, alphas=(1.0,))
-    # Stage I's label MLP at its own budget: 2 x 256 at 3000 steps placed 0% on ground where this
-    # placed 46% (results/ground_place), so a cut budget would sweep another learner.
-    label: BCConfig = LABEL_MLP
-    bootstrap: int = 1000  # replicates of the minimum-count interval
-
-    def __post_init__(self):
-        counts = tuple(self.counts)
-        if not counts or any(c < 1 for c in counts) or list(counts) != sorted(set(counts)):
-            raise ValueError(f"counts={counts} must be increasing positive demonstration counts, e.g. 10 20 ... 200")
-        if self.seeds < 1 or self.eval_rollouts < 1:
-            raise ValueError(f"seeds={self.seeds} and eval_rollouts={self.eval_rollouts} must be >= 1")
-        unknown = set(self.learners) - set(LEARNERS)
-        if unknown:
-            raise ValueError(f"learners {sorted(unknown)} unknown; choose from {list(LEARNERS)}")
-        if self.bc.target != "motion" or self.label.target != "label":
-            raise ValueError(f"bc regresses the joint motion (learner mlp) and label the ee_delta label (mlp_label); got "
-                             f"bc.target={self.bc.target!r}, label.target={self.label.target!r}")
-        if self.dqn.online_iterations:
-            raise ValueError("the sweep trains the DQN's offline phase only; set dqn.online_iterations=0")
-        if len(self.dqn.alphas) != 1:
-            raise ValueError(f"the sweep trains one alpha (Stage I's choice), got dqn.alphas={self.dqn.alphas}")
 
 
 def prefix_rows(steps: DemoSteps, counts: Sequence[int]) -> np.ndarray:
@@ -184,6 +131,78 @@ def train_dqn(env, steps: DemoSteps, config: SweepConfig):
     net = _sharded(jax.vmap(per_count), len(rows))(demo)
     consts = jax.tree_util.tree_map(lambda a: jnp.repeat(a[:, None], config.seeds, 1), _stack(consts))
     return QParams(net, consts, jnp.zeros((len(rows), config.seeds), jnp.float32)), trainer
+
+
+def fit_mlp(env, episodes, bc: BCConfig, config: SweepConfig):
+    """`train_mlp` on `episodes` smoothed as `bc` says, and the policy its artifact builds."""
+    steps = demo_steps(episodes, bc.smoothing)
+    params, _ = train_mlp(steps, bc, config)
+    policy, _ = artifact.build("mlp", policy_config(bc.hidden, steps.obs.shape[1], steps.dq.shape[1],
+                                                    env.action_space, DEADBAND, bc.target), env)
+    return params, policy
+
+
+def fit_dqn(env, episodes, dqn: DQNConfig, config: SweepConfig):
+    """`train_dqn` on the transitions of `episodes`, and the policy its artifact builds."""
+    params, trainer = train_dqn(env, demo_steps(episodes).transitions(), config)
+    policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, dqn), env)
+    return params, policy
+
+
+# LEARNERS names the functions above, and SweepConfig's default learners are its keys: both follow them.
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """A swept learner, keyed in LEARNERS by the name SweepConfig.learners and the results use."""
+
+    title: str  # in tables and legends
+    action_space: str  # of its demonstrations, and the one its policy acts in
+    config: str  # its own field of SweepConfig, which --reuse compares beside SHARED_CONFIG
+    # (env, episodes, its config, the SweepConfig) -> (params with leading (counts, seeds) axes, the policy)
+    train: Callable[..., tuple]
+
+
+LEARNERS = {
+    "mlp": Learner("MLP", "joint_delta", "bc", fit_mlp),
+    "dqn": Learner("DQN", "joint_delta", "dqn", fit_dqn),
+    "mlp_label": Learner("MLP (label)", "ee_delta", "label", fit_mlp),
+}
+SHARED_CONFIG = ("counts", "seeds", "eval_rollouts", "eval_seed", "bootstrap")  # every learner's
+THRESHOLDS = (("pickup", 0.8), ("pickup", 1.0), ("place", 0.8))
+DEADBAND = mlp_command.Args.deadband  # the MLP's joint_delta deadband: Stage I's (train_mlp.py's default)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    counts: tuple[int, ...] = tuple(range(10, 201, 10))  # the paper's increments of 10
+    seeds: int = 3  # training seeds per count
+    eval_rollouts: int = 20  # test placements per (count, seed); every setting sees the same ones
+    eval_seed: int = 0  # seed of the test placement stream
+    learners: tuple[str, ...] = tuple(LEARNERS)
+    # Stage I's MLP (5-sample single-pass smoothing of the lattice motion) at a sweep budget.
+    bc: BCConfig = BCConfig(smoothing=SmoothingConfig(window=5, passes=1), fit=FitConfig(steps=2000, steps_per_chunk=2000))
+    # The offline phase at Stage I's selected alpha (results/table1/desk_dqn.json: 1.0).
+    dqn: DQNConfig = DQNConfig(offline_updates=1000, online_iterations=0, alphas=(1.0,))
+    # Stage I's label MLP at its own budget: 2 x 256 at 3000 steps placed 0% on ground where this
+    # placed 46% (results/ground_place), so a cut budget would sweep another learner.
+    label: BCConfig = LABEL_MLP
+    bootstrap: int = 1000  # replicates of the minimum-count interval
+
+    def __post_init__(self):
+        counts = tuple(self.counts)
+        if not counts or any(c < 1 for c in counts) or list(counts) != sorted(set(counts)):
+            raise ValueError(f"counts={counts} must be increasing positive demonstration counts, e.g. 10 20 ... 200")
+        if self.seeds < 1 or self.eval_rollouts < 1:
+            raise ValueError(f"seeds={self.seeds} and eval_rollouts={self.eval_rollouts} must be >= 1")
+        unknown = set(self.learners) - set(LEARNERS)
+        if unknown:
+            raise ValueError(f"learners {sorted(unknown)} unknown; choose from {list(LEARNERS)}")
+        if self.bc.target != "motion" or self.label.target != "label":
+            raise ValueError(f"bc regresses the joint motion (learner mlp) and label the ee_delta label (mlp_label); got "
+                             f"bc.target={self.bc.target!r}, label.target={self.label.target!r}")
+        if self.dqn.online_iterations:
+            raise ValueError("the sweep trains the DQN's offline phase only; set dqn.online_iterations=0")
+        if len(self.dqn.alphas) != 1:
+            raise ValueError(f"the sweep trains one alpha (Stage I's choice), got dqn.alphas={self.dqn.alphas}")
 
 
 def evaluate_grid(env, policy, params, config: SweepConfig, timing: dict | None = None) -> dict[str, np.ndarray]:
@@ -284,19 +303,12 @@ def run(demos: Mapping[str, tuple], config: SweepConfig, reuse: Mapping[str, dic
             print(f"sweep {learner}: reusing the curve of {reuse[learner]['reused_from'].get('created')} (same settings)")
             out[learner] = reuse[learner]
             continue
-        env, episodes = demos[LEARNERS[learner].action_space]
+        spec = LEARNERS[learner]
+        env, episodes = demos[spec.action_space]
         t0, c0 = time.perf_counter(), time.process_time()
         # The policies as their artifacts build them (the same identity): a shipped policy's
         # robustness curve then runs the grid program this one traced.
-        if learner == "dqn":
-            params, trainer = train_dqn(env, demo_steps(episodes).transitions(), config)
-            policy, _ = artifact.build("dqn", dqn_artifact_config(trainer, config.dqn), env)
-        else:
-            bc = getattr(config, LEARNERS[learner].config)
-            steps = demo_steps(episodes, bc.smoothing)
-            params, _ = train_mlp(steps, bc, config)
-            policy, _ = artifact.build("mlp", policy_config(bc.hidden, steps.obs.shape[1], steps.dq.shape[1],
-                                                            env.action_space, DEADBAND, bc.target), env)
+        params, policy = spec.train(env, episodes, getattr(config, spec.config), config)
         jax.block_until_ready(params)
         timing = {"train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0}
         n = len(config.counts) * config.seeds
