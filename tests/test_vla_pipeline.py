@@ -4,6 +4,7 @@ import shutil
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
@@ -28,7 +29,15 @@ from mjxbench.vla.policy import (
     save_policy,
     wrap_env,
 )
-from mjxbench.vla.train import TrainConfig, check_lora_rank, fit, init_train_state
+from mjxbench.vla.train import (
+    TrainConfig,
+    check_lora_rank,
+    fit,
+    init_train_state,
+    jitted_chunk,
+    pad_rows,
+    validation_subset,
+)
 from mjxbench.vla.variants import make_policy_params, make_variant
 
 pytestmark = pytest.mark.slow  # collects demos and compiles the evaluator with the backbone inside
@@ -142,6 +151,39 @@ def test_loss_falls_and_resume_matches(trained, variant):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(CheckpointError, match="different run"):
         fit(variant, batch, batch, CFG, directory=directory, meta={"run": "other"}, resume=True)
+
+
+def test_padded_training_sets_share_one_program(trained, variant, tmp_path):
+    batch, result = trained["batch"], trained["result"]
+    n = batch["actions"].shape[0]
+    program = jitted_chunk(variant, CFG)
+    compiled = program._cache_size()
+    padded = fit(variant, batch, batch, CFG, directory=tmp_path / "padded", meta={"run": "test"}, pad_to=n + 37)
+    # The real examples' minibatches: the unpadded run's training curve and weights, bit for bit.
+    assert [{k: v for k, v in row.items() if not k.startswith("val_")} for row in padded.history] == [
+        {k: v for k, v in row.items() if not k.startswith("val_")} for row in result.history
+    ]
+    for a, b in zip(jax.tree.leaves(padded.head), jax.tree.leaves(result.head), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert all(np.isfinite(row["val_loss"]) for row in padded.history)
+    # A smaller training and validation set runs the same compiled program.
+    half = jax.tree.map(lambda x: x[: n // 2], batch)
+    fit(variant, half, half, CFG, directory=tmp_path / "half", meta={"run": "test"}, pad_to=n + 37)
+    assert program._cache_size() == compiled + 1
+    # The padded validation rows weigh nothing: other content there, the same validation metrics.
+    val = validation_subset(half, CFG.val_examples)
+    m = val["actions"].shape[0]
+    weights = (jnp.arange(CFG.val_examples) < m).astype(jnp.float32)
+    edge = pad_rows(val, CFG.val_examples)
+    other = jax.tree.map(lambda x: x.at[m:].set(jnp.flip(x, 0)[m:]), edge)
+    state, train = init_train_state(variant, CFG), pad_rows(half, n + 37)
+
+    def val_metrics(rows, w):
+        _, out = program(state, train, rows, None, jnp.int32(n // 2), w)
+        return {k: float(v) for k, v in out.items() if k.startswith("val_")}
+
+    assert val_metrics(edge, weights) == val_metrics(other, weights)
+    assert val_metrics(edge, weights) != val_metrics(other, weights.at[m].set(1.0))
 
 
 def test_lora_trains_only_adapters(trained, variant, tmp_path):

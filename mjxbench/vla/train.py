@@ -6,6 +6,12 @@ drawn on device from the normalised training examples of ``mjxbench.vla.data.tra
 checkpoints and resume, and keeps one history row per chunk (mean training metrics over the chunk,
 the validation loss at its end with a fixed key, so the validation curve is comparable).
 
+A jitted chunk's program depends on the shapes of the training and validation sets. ``fit(...,
+pad_to=N)`` pads both to fixed sizes (the real size becomes an argument), so training sets of every
+size up to N, e.g. the demo counts of ``experiments/pretrain_flow_head.py``'s compare stage, run one
+compiled program; the jitted chunk is also kept per (variant, config), so a later ``fit`` in the
+same process reuses it without tracing.
+
 With ``lora_rank > 0`` only adapters on the transformer trunk's kernels (``lora.trunk_targets``,
 openpi's attention + MLP choice) are optimised; the base head is an argument of the jitted chunk,
 merged inside the loss with its gradient stopped, so it stays frozen.
@@ -14,6 +20,7 @@ merged inside the loss with its gradient stopped, so it stays frozen.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Mapping
@@ -143,16 +150,45 @@ def validation_subset(batch: Mapping[str, Any] | None, n: int):
     return jax.tree.map(lambda x: x[idx], batch)
 
 
+def pad_rows(batch: Mapping[str, Any], rows: int):
+    """``batch`` with its last example repeated up to ``rows`` examples (real data: no NaN to mask)."""
+    n = batch["actions"].shape[0]
+    if rows < n:
+        raise ValueError(f"cannot pad {n} training examples to pad_to={rows}: pass pad_to >= {n} "
+                         "(the size of the largest training set that is to share the program)")
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], rows - n, axis=0)]), batch)
+
+
 def make_chunk(variant, cfg: TrainConfig):
-    """-> chunk(state, train, val, base) -> (state, metrics): ``steps_per_chunk`` optimiser steps."""
+    """-> chunk(state, train, val, base, n_train=None, val_weights=None) -> (state, metrics):
+    ``steps_per_chunk`` optimiser steps.
+
+    ``n_train`` (an int32 scalar): minibatches come from the first ``n_train`` examples of ``train``
+    only (None: all of them). ``val_weights`` (one 0/1 weight per example of ``val``): the validation
+    metrics are the weighted means of each example scored on its own (None: of the whole ``val``
+    scored as one batch, whose noise draws depend on its size).
+    """
     optimizer = make_optimizer(cfg)
 
     def loss(params, base, batch, key):
         head = lora_merge(base, params) if cfg.lora_rank else params
         return variant.loss(head, batch, key)
 
-    def chunk(state, train, val, base):
-        n = train["actions"].shape[0]
+    def validate(params, base, val, weights):
+        # One fixed key: the validation curve moves only when the weights do.
+        key = jax.random.PRNGKey(cfg.seed + 1)
+        if weights is None:
+            return loss(params, base, val, key)[1]
+        # The losses average over their batch; scoring examples one by one lets padding weigh nothing.
+        def one(example, k):
+            return loss(params, base, jax.tree.map(lambda x: x[None], example), k)[1]
+
+        per_example = jax.vmap(one)(val, jax.random.split(key, weights.shape[0]))
+        return {k: jnp.sum(v * weights) / jnp.sum(weights) for k, v in per_example.items()}
+
+    def chunk(state, train, val, base, n_train=None, val_weights=None):
+        # A traced n_train draws the same indices as the static size (jax.random.randint).
+        n = train["actions"].shape[0] if n_train is None else n_train
 
         def step(carry, _):
             params, opt, key = carry
@@ -168,12 +204,17 @@ def make_chunk(variant, cfg: TrainConfig):
         (params, opt, key), metrics = jax.lax.scan(step, carry, None, length=cfg.steps_per_chunk)
         out = {f"train_{k}": jnp.mean(v) for k, v in metrics.items()}
         if val is not None:
-            # One fixed key: the validation curve moves only when the weights do.
-            _, val_metrics = loss(params, base, val, jax.random.PRNGKey(cfg.seed + 1))
-            out.update({f"val_{k}": v for k, v in val_metrics.items()})
+            out.update({f"val_{k}": v for k, v in validate(params, base, val, val_weights).items()})
         return {"params": params, "opt": opt, "key": key}, out
 
     return chunk
+
+
+@functools.lru_cache(maxsize=8)  # the compare stage holds 2 (full and scratch share one; LoRA)
+def jitted_chunk(variant, cfg: TrainConfig):
+    """``jax.jit(make_chunk(variant, cfg))``, one per (variant, config): a later fit of the same head and
+    settings (the compare stage's next method or demo count) finds its compiled program in memory."""
+    return jax.jit(make_chunk(variant, cfg))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,7 +223,7 @@ class TrainResult:
     history: list[dict]
     steps_per_second: float | None  # after the first (compiling) chunk; None if it was the only one
     seconds: float
-    compile_seconds: float | None  # first chunk of this process (compile + run)
+    compile_seconds: float | None  # first chunk of this fit (compile + run; run only when jitted_chunk had it)
 
 
 def fit(
@@ -196,23 +237,41 @@ def fit(
     resume: bool = False,
     base=None,
     on_row=None,
+    pad_to: int | None = None,
 ) -> TrainResult:
     """Train ``variant`` on normalised examples; checkpoints under ``directory`` (resumable).
 
     ``meta`` identifies the run: resuming from a checkpoint with other meta raises CheckpointError.
     ``on_row`` is ``run_resumable``'s per-chunk hook (e.g. ``mjxbench.logs.TrainLog.row``).
+    ``pad_to``: pad the training set to this many examples and the validation subset to
+    ``cfg.val_examples``, so every training set of up to ``pad_to`` examples (with or without a base)
+    runs one compiled program. Minibatches are the same as unpadded (drawn from the real examples
+    with the same key); the validation metrics are means over the real examples, each scored with
+    its own noise draw (unpadded: one draw for the whole subset), so the val flow loss differs by
+    that Monte-Carlo noise while the deterministic terms (subtask / phase cross-entropy) agree.
     """
     state = init_train_state(variant, cfg, base)
     val = validation_subset(val_batch, cfg.val_examples)
-    jitted = jax.jit(make_chunk(variant, cfg))
+    padding = ()
+    if pad_to is not None:
+        # Real sizes become data: scalar and weights, not shapes.
+        n_train = jnp.asarray(train_batch["actions"].shape[0], jnp.int32)
+        train_batch = pad_rows(train_batch, pad_to)
+        weights = None
+        if val is not None:
+            weights = (jnp.arange(cfg.val_examples) < val["actions"].shape[0]).astype(jnp.float32)
+            val = pad_rows(val, cfg.val_examples)
+        padding = (n_train, weights)
+    jitted = jitted_chunk(variant, cfg)
     durations: list[float] = []
     # Only the LoRA loss reads the frozen base; full fine-tuning trains a copy of it (the state), so
-    # it compiles to the same program as training from scratch on the same data (one cache entry).
+    # it compiles to the same program as training from scratch on the same data (one cache entry:
+    # a restored head's leaves have init's avals, no weak types).
     frozen = base if cfg.lora_rank else None
 
     def timed_chunk(state):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(jitted(state, train_batch, val, frozen))
+        out = jax.block_until_ready(jitted(state, train_batch, val, frozen, *padding))
         durations.append(time.perf_counter() - t0)
         return out
 
