@@ -110,13 +110,13 @@ class Args:
 
 
 def _fit(variant, frames: vdata.Frames, norms, cfg: TrainConfig, directory: pathlib.Path, meta: dict,
-         data: vdata.DataConfig, demo_seed: int, base=None):
+         data: vdata.DataConfig, demo_seed: int, base=None, pad_to: int | None = None):
     train_frames, val_frames = frames.split(data.val_fraction, demo_seed)
     state_norm, action_norm = norms if norms is not None else vdata.fit_normalizers(train_frames, data)
     train = vdata.training_batch(train_frames, variant, state_norm, action_norm)
     val = None if val_frames is None else vdata.training_batch(val_frames, variant, state_norm, action_norm)
     trained = fit(variant, train, val, cfg, directory=directory / "checkpoints", meta=meta,
-                  resume=ckpt.latest_step(directory / "checkpoints") is not None, base=base)
+                  resume=ckpt.latest_step(directory / "checkpoints") is not None, base=base, pad_to=pad_to)
     return make_policy_params(variant, trained.head, state_norm, action_norm), trained
 
 
@@ -228,6 +228,9 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
                         expert=args.expert, collect=collect)
     ds = Dataset(collect_to_store(store))
     norms = None if base_head is None or args.refit_norms else (base_head["state_norm"], base_head["action_norm"])
+    # Every count's training set padded to the largest count's frames: one compiled program trains every
+    # head but LoRA's (one more), instead of one per count (each ~30 s to compile on a GPU).
+    pad_to = int(sum(ds.lengths[:max(args.n_demos)]))
     conditions = [{"method": "pretrained (zero-shot)", "n_demos": 0}]
     heads = [base_head]
     longest = 0
@@ -244,7 +247,7 @@ def stage_compare(args: Args, pretrained: pathlib.Path) -> dict | None:
                     **{f"train.{k}": v for k, v in dataclasses.asdict(cfg).items()}}
             head, trained = _fit(variant, frames, None if method == "scratch" else norms, cfg,
                                  args.out / "compare" / f"{args.scene}_{method}_{n}", meta, args.data, args.demo_seed,
-                                 base=None if method == "scratch" else base_head["model"])
+                                 base=None if method == "scratch" else base_head["model"], pad_to=pad_to)
             print(f"[compare] {method} n={n}: loss {trained.history[-1]['train_loss']:.4f}")
             heads.append(head)
             conditions.append({"method": method, "n_demos": n, **_summary(trained)})
