@@ -6,9 +6,11 @@
 #
 # The device tool sends the session's checkout plus the ignored paths named in `carry` (64 MiB per
 # call: with the wheels, move the VLA checkpoints' params.npz out of the checkout meanwhile). The
-# wheels (../shared/tools/gpu-wheels, less mujoco-studio and imageio-ffmpeg) go into an ignored
+# wheels (what the device image lacks: ../shared/tools/gpu-wheels' set less mujoco-studio, plus brax,
+# tyro and the rest of gpu_prepare.sh's list) go into an ignored
 # .gpu/whl/; the 91 MB text encoder travels as the 0.3 MiB text pack
-# benchmarks/gpu_pack_text_encoder.py writes. The command on the device, carry
+# benchmarks/gpu_pack_text_encoder.py writes (`bash benchmarks/gpu_prepare.sh` makes both and moves the
+# params.npz out; `... restore` after). The command on the device, carry
 # [".gpu/whl", ".gpu/vla/text_pack.npz"] (a following call on the warm machine needs only the pack):
 #   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
 #     .gpu/whl/*.whl && export PYTHONPATH=/tmp/site:$PWD MJXBENCH_CACHE_DIR=/tmp/jaxcache \
