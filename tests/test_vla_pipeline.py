@@ -106,7 +106,10 @@ def test_feature_cache_round_trip(store, episodes):
     assert feats["agent"].shape == (n0 + n1, 1280) and feats["wrist"].shape == (n0 + n1, 1280)
     bb = get_backbone("efficientnet_lite0")
     direct = np.asarray(bb.features(bb.variables(), episodes[1]["images/wrist"][:4]))
-    np.testing.assert_allclose(feats["wrist"][n0 : n0 + 4], direct, rtol=1e-5, atol=1e-5)
+    # The cache ran the backbone over whole episodes, this over 4 images: float32 convolutions batched
+    # differently round differently on some CPUs (1.1e-5 on one of 5120 features on an AVX2 host, within 1e-5 with
+    # AVX-512). A wrong episode, frame or camera is off by ~0.1.
+    np.testing.assert_allclose(feats["wrist"][n0 : n0 + 4], direct, rtol=1e-4, atol=1e-4)
     cache = vdata.feature_cache_dir(store, "efficientnet_lite0")
     stamp = (cache / "agent.npy").stat().st_mtime_ns
     again = vdata.cached_features(store, [1])  # a subset of what is cached: read, not recomputed
