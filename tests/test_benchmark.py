@@ -85,6 +85,12 @@ def test_quick_tables_1_and_2_are_results_of_the_quick_protocol(quick):
         fixed = _json(args.out / "table1" / f"desk_{name}.json")["fixed"]
         assert fixed["n_rollouts"] == 1 and fixed["pickup"]["n"] == 1
         assert fixed["perturbation"]["piece_xy"] == [0.0, 0.0] and fixed["perturbation"]["piece_yaw"] == 0.0
+    # train_dqn.py's wall time split into its phases (demos, setup, train, evaluate, random baseline).
+    dqn = _json(args.out / "table1" / "desk_dqn.json")
+    phases = dqn["phase_seconds"]
+    assert set(phases) == {"demos", "setup", "train", "evaluate", "random_baseline"}
+    assert min(phases.values()) >= 0 and phases["train"] == dqn["train_seconds"]
+    assert sum(phases.values()) <= dqn["wall_seconds"]
 
 
 def test_quick_sweep_has_one_curve_point_per_count_and_seed(quick):

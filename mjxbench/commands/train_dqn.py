@@ -24,7 +24,7 @@ from mjxbench.agents.mlp_bc import overfit_signal
 from mjxbench.learn import image_input
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
-from mjxbench.learn.loop import run_resumable
+from mjxbench.learn.loop import NOT_TRAINING, run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
@@ -49,6 +49,10 @@ class Args:
     demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
     n_demos: int | None = None  # demonstrations to use (default: collect DEFAULT_DEMOS[agent], or all of --demos)
     demo_seed: int = 0
+    # Fresh demonstrations collected per program run; on a GPU all of --n-demos at once (100 desk demos
+    # 16 at a time took 53 of a warm 98 s DQN run on an H100). Same placements, but another batch
+    # layout rounds differently, so same numbers need the same value.
+    collect_batch: int = 16
     seeds: int = 1  # training seeds (each alpha of --dqn.alphas is run with every seed)
     out: pathlib.Path = pathlib.Path("runs/dqn")
     resume: bool = False
@@ -75,8 +79,8 @@ class Args:
 def run_meta(args: Args, demo_info: dict, trainer, artifact_cfg: dict) -> dict:
     """What a checkpoint must match to be resumed by this run."""
     config = dataclasses.asdict(args)
-    for key in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard"):
-        config.pop(key)  # evaluation and bookkeeping settings do not change the training state
+    for key in NOT_TRAINING:
+        config.pop(key)
     return {
         "trainer": "train_dqn",
         "scene": args.scene,
@@ -106,7 +110,9 @@ def main(args: Args) -> dict:
     t_start = time.perf_counter()
     env = make(args.scene, action_space="joint_delta", perturbation=args.perturbation, episode_steps=args.episode_steps)
     n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else DEFAULT_DEMOS[args.agent]
-    episodes, demo_info = load_demos(env, args.demos, n_demos, args.demo_seed)
+    episodes, demo_info = load_demos(env, args.demos, n_demos, args.demo_seed, args.collect_batch)
+    # Seconds per phase, so a wall-time target can be read against what is not training.
+    phases = {"demos": time.perf_counter() - t_start}
     if demo_info["action_space"] != "joint_delta":
         print(f"warning: {args.demos} was collected in {demo_info['action_space']!r}; its joint_delta labels are "
               "quantised from the recorded motion, not the actions that produced it", file=sys.stderr)
@@ -155,12 +161,13 @@ def main(args: Args) -> dict:
     if hrl_curves is not None:
         log.curves("subgoal", hrl_curves)
     t_train = time.perf_counter()
+    phases["setup"] = t_train - t_start - phases["demos"]
     # The deployed QParams' fields beside the weights, so any checkpoint exports to an artifact.
     constants = {"consts": trainer.consts, "epsilon": jnp.zeros((), jnp.float32)}
     state, history = run_resumable(stages, state, directory=args.out / "checkpoints", meta=meta,
                                         resume=args.resume, every=args.checkpoint_every, postfix=postfix,
                                         desc=f"{args.agent} {args.scene}", constants=constants, on_row=log.row)
-    train_seconds = time.perf_counter() - t_train
+    train_seconds = phases["train"] = time.perf_counter() - t_train
 
     choice = select_alpha(args.dqn, history[-1]["val_accuracy"], len(seeds))
     runs = choice["runs"]
@@ -175,14 +182,18 @@ def main(args: Args) -> dict:
                        "held-out action agreement": ["val_accuracy"], "online episodes": ["online_pickup", "online_place"]},
                       title=f"{args.agent.upper()} on {args.scene}: all runs (seeds x alphas {list(args.dqn.alphas)})")
 
+    t_eval = time.perf_counter()
     policy, _ = artifact.build(args.agent, artifact_cfg, env)
     per_run = [trainer.params(jax.tree_util.tree_map(lambda a, i=i: a[i], state)) for i in runs]
     evaluator = Evaluator(env, policy, EvalConfig(n_rollouts=args.eval_rollouts, seed=args.eval_seed,
                                                   fixed_rollouts=args.fixed_rollouts))
     result = evaluate_pooled(evaluator, [image_input.deploy(p, artifact_cfg) for p in per_run])
     fixed = result.pop("fixed")
+    phases["evaluate"] = time.perf_counter() - t_eval
+    t_random = time.perf_counter()
     random_params = trainer.params(jax.tree_util.tree_map(lambda a: a[0], state), epsilon=1.0)
     random_result = evaluator.evaluate(image_input.deploy(random_params, artifact_cfg))
+    phases["random_baseline"] = time.perf_counter() - t_random
     log.rates(len(history), result)
     log.rates(len(history), fixed, "eval_fixed")
     log.close()
@@ -207,6 +218,7 @@ def main(args: Args) -> dict:
         history=history,
         train_seconds=train_seconds,
         wall_seconds=time.perf_counter() - t_start,
+        phase_seconds=phases,
         **({"subgoal_history": hrl_curves} if hrl_curves is not None else {}),
         **provenance(args),
     )

@@ -18,7 +18,7 @@ from mjxbench.agents.mlp_bc import BCConfig, artifact_config, make_bc, overfit_s
 from mjxbench.learn import image_input
 from mjxbench.learn.curves import plot_history
 from mjxbench.learn.demos import demo_steps, load_demos
-from mjxbench.learn.loop import run_resumable
+from mjxbench.learn.loop import NOT_TRAINING, run_resumable
 from mjxbench.envs import make
 from mjxbench.envs.placements import stream
 from mjxbench.eval.evaluator import EvalConfig, Evaluator, evaluate_pooled
@@ -34,6 +34,7 @@ class Args:
     demos: pathlib.Path | None = None  # episode store; None: collect --n-demos with the scripted expert
     n_demos: int | None = None  # demonstrations to use (default: collect 10, or all of --demos)
     demo_seed: int = 0
+    collect_batch: int = 16  # fresh demonstrations per program run (train_dqn.py's --collect-batch says why)
     demo_action_space: Literal["ee_delta", "joint_delta"] = "ee_delta"  # how collected demos are driven
     action_space: Literal["ee_delta", "joint_delta"] | None = None  # how the policy acts (default: as the demos)
     deadband: float = 0.5  # joint_delta: a joint moves once its accumulated predicted motion reaches this fraction of a step
@@ -61,7 +62,7 @@ def main(args: Args) -> dict:
     demo_env = make(args.scene, action_space=args.demo_action_space, perturbation=args.perturbation,
                     episode_steps=args.episode_steps)
     n_demos = args.n_demos if args.n_demos is not None or args.demos is not None else 10
-    episodes, demo_info = load_demos(demo_env, args.demos, n_demos, args.demo_seed)
+    episodes, demo_info = load_demos(demo_env, args.demos, n_demos, args.demo_seed, args.collect_batch)
     images, image = (image_input.demo_features(args.demos, demo_info["count"], args.backbone) if args.bc.agent_image
                      else (None, None))
     steps = demo_steps(episodes, args.bc.smoothing, images)
@@ -78,7 +79,7 @@ def main(args: Args) -> dict:
         "trainer": "train_mlp",
         "scene": args.scene,
         "config": {k: v for k, v in dataclasses.asdict(args).items()
-                   if k not in ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard")},
+                   if k not in NOT_TRAINING},
         "demos": demo_info,
         "network": {"hidden": list(args.bc.hidden), "inputs": int(train.obs.shape[1]), "outputs": int(problem.dq_norm.center.shape[0]) + 1},
         "artifact": recipe("mlp", artifact_cfg, args.scene),

@@ -481,5 +481,7 @@ def print_training_summary(title: str, result: Mapping[str, Any], loss_name: str
     print(f"  {error} (held-out, one step), overfit: "
           f"{'yes' if overfit['overfit'] else 'no'} ({loss_name} train {overfit['final_train_loss']:.3g}, "
           f"val {overfit['final_val_loss']:.3g}, best val {overfit['best_val_loss']:.3g})")
-    print(f"  trained in {result['train_seconds']:.0f}s, total {result['wall_seconds']:.0f}s; wrote {paths['result']} and {paths['curves']}")
+    phases = "".join(f", {k.replace('_', ' ')} {v:.0f}s" for k, v in result.get("phase_seconds", {}).items() if k != "train")
+    print(f"  trained in {result['train_seconds']:.0f}s, total {result['wall_seconds']:.0f}s{phases}; "
+          f"wrote {paths['result']} and {paths['curves']}")
     print(f"  policy artifact: {paths['artifact']}  (python experiments/evaluate.py --policy {paths['artifact']})")

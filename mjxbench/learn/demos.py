@@ -179,11 +179,12 @@ def demo_steps(episodes: Sequence, smoothing=None, images: Sequence[np.ndarray] 
     return DemoSteps(*(np.concatenate(cols) for cols in zip(*parts, strict=True)))
 
 
-def load_demos(env, path=None, n: int | None = None, seed: int = 0) -> tuple[list, dict]:
+def load_demos(env, path=None, n: int | None = None, seed: int = 0, batch_size: int = 16) -> tuple[list, dict]:
     """Demonstrations for `env`'s scene: the episode store at `path`, or `n` fresh scripted-expert ones.
 
     Fresh ones are collected in `env`'s action space with mjxbench.demos.collect (successful
-    episodes only). -> (episodes, info: source, action_space, count, sha256 of their contents).
+    episodes only), `batch_size` rollouts per program run (episode i is placement i whatever the
+    batch). -> (episodes, info: source, action_space, count, sha256 of their contents).
     """
     import hashlib
 
@@ -203,7 +204,7 @@ def load_demos(env, path=None, n: int | None = None, seed: int = 0) -> tuple[lis
             raise ValueError(f"collecting demonstrations needs n >= 2 (a train/validation split), got {n}")
         from mjxbench.demos.collect import collect_episodes
 
-        episodes = collect_episodes(env, n, seed=seed)
+        episodes = collect_episodes(env, n, seed=seed, batch_size=batch_size)
         info = {"source": "scripted expert", "action_space": env.action_space, "seed": seed}
     digest = hashlib.sha256()
     for ep in episodes:

@@ -22,6 +22,12 @@ import jax
 from mjxbench.learn.state import CheckpointError, latest_step, restore, save
 from mjxbench.provenance import to_json_safe
 
+# Trainer flags left out of the config a checkpoint must match to be resumed: evaluation, bookkeeping,
+# and how many demonstrations a program run collects (the same placements; the float rounding of
+# another batch layout can change the episodes, which the meta's demonstration digest catches).
+NOT_TRAINING = ("resume", "out", "eval_rollouts", "fixed_rollouts", "eval_seed", "checkpoint_every", "tensorboard",
+                "collect_batch")
+
 Stage = tuple[str, Callable[[Any], tuple[Any, dict]], int]  # (name, jitted chunk fn, number of chunks)
 
 
