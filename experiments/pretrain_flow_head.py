@@ -64,7 +64,7 @@ from mjxbench.scenes.corpus import CorpusConfig, generate_tasks
 from mjxbench.scenes.registry import get_task
 from mjxbench.vla import data as vdata
 from mjxbench.vla.policy import POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy
-from mjxbench.vla.policy import vla_params
+from mjxbench.vla.policy import head_cameras, vla_params
 from mjxbench.vla.pretrain import corpus_frames, evaluate_heads, heads_program
 from mjxbench.vla.train import TrainConfig, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
@@ -178,7 +178,7 @@ def stage_pretrain(args: Args) -> pathlib.Path:
 def eval_setup(args: Args, variant):
     """(VisionEnv of the scene, the chunked policy, the params every head shares: backbone, instruction)."""
     env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size,
-                    render_every=replan_every(args))
+                    render_every=replan_every(args), cameras=head_cameras(variant))
     policy = make_vla_policy(variant, replan_every(args), args.data.backbone,
                              {"agent": args.image_size, "wrist": args.image_size}, wrist_force=args.data.wrist_force)
     shared = vla_params(None, env.task.instruction, args.data.backbone)

@@ -22,6 +22,7 @@ from mjxbench.policies import artifact
 from mjxbench.vla.policy import (
     VisionEnv,
     export_artifact,
+    head_cameras,
     load_policy,
     make_vla_policy,
     read_policy_meta,
@@ -338,6 +339,22 @@ def test_default_run_chunks_and_head_flags():
     assert fh.build_variant(fh.Args(head=fh.Head(horizon=50)))[0].config.horizon == 50
     with pytest.raises(ValueError, match=r"--head.* \{'width': 64\} conflicts with --from"):
         fh.build_variant(fh.Args(from_=Path("/nonexistent"), head=fh.Head(width=64)))
+
+
+def test_vision_env_renders_only_the_cameras_its_head_reads(env):
+    """OpenVLA reads the agent view alone: its env renders no wrist image (nor does its artifact ask
+    for one); pi0 reads both views."""
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
+    base = make("desk", action_space="ee_delta", perturbation="paper")
+    for name, cameras in (("desk_openvla", ("agent",)), ("desk_pi0", ("agent", "wrist"))):
+        vision_env = artifact.env_for(shipped / name, base)
+        assert vision_env.cameras == cameras, name
+        obs = jax.eval_shape(vision_env.reset, jax.random.PRNGKey(0)).obs
+        assert {k for k in obs if k.startswith("images/")} == {f"images/{c}" for c in cameras}
+        assert {k for k in artifact.read_spec(shipped / name).obs_spec if k.startswith("images/")} == set(
+            f"images/{c}" for c in cameras)
+    assert head_cameras(make_variant("openvla", **TINY | {"horizon": 1})) == ("agent",)
+    assert head_cameras(make_variant("pi0", **TINY)) == ("agent", "wrist")
 
 
 def test_dqn_with_agent_image_features(store, episodes, tmp_path):

@@ -3,7 +3,8 @@
     python -m mjxbench.bench.robustness_vla [--out results/robustness] [--vla.policies desk_pi0 ground_openvla]
         [--vla.eval-rollouts 50] [--robustness.magnitudes 0 0.5 1 1.5 2]
 
-A VLA head renders two cameras per control step, so its rows cost far more than the RL ones and
+A VLA head renders the cameras it reads (both for pi0 / pi0.5, the agent view for OpenVLA) at
+every control step it replans, so its rows cost far more than the RL ones and
 get their own placement count (`eval_rollouts`, default the RL rows'). As in the RL rows
 (`robustness.curve`) the magnitude is data and every magnitude sees the same test placements (the
 same unit draws scaled by m), but the magnitude is a per-rollout input of the evaluator's rollout

@@ -27,7 +27,7 @@ from mjxbench.logs import cli_log
 from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.policies.artifact import ARTIFACT_DIR
-from mjxbench.vla.policy import (POLICY_DIR, VisionEnv, export_artifact, make_vla_policy, restore_policy, save_policy,
+from mjxbench.vla.policy import (POLICY_DIR, VisionEnv, export_artifact, head_cameras, make_vla_policy, restore_policy, save_policy,
                                  vla_params, wrist_force)
 from mjxbench.vla.train import TrainConfig, check_lora_rank, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
@@ -235,7 +235,7 @@ def main(args: Args) -> dict:
     )
 
     env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation=args.perturbation), sizes["agent"],
-                    sizes["wrist"], render_every=replan_every)
+                    sizes["wrist"], render_every=replan_every, cameras=head_cameras(variant))
     policy = make_vla_policy(variant, replan_every, args.data.backbone, sizes, wrist_force=args.data.wrist_force)
     params = vla_params(head, env.task.instruction, args.data.backbone)
     latency = chunk_latency(policy, params, jax.jit(env.reset)(jax.random.PRNGKey(0)).obs, args.latency_calls)

@@ -139,6 +139,13 @@ def _check_images(obs, cameras, sizes: Mapping[str, int]):
             )
 
 
+def head_cameras(variant) -> tuple[str, ...]:
+    """The cameras a head reads (its feature inputs): the VisionEnv it runs in renders only these.
+    OpenVLA reads the agent view alone, and rendering the wrist view too was ~40 % of its control step
+    on 2 CPU cores (benchmarks/RESULTS.md, session 14)."""
+    return tuple(cam for cam, key in CAMERA_KEYS.items() if key in variant.config.feature_dims)
+
+
 def make_vla_policy(
     variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None,
     lockstep: bool = True, wrist_force: bool = False,
@@ -155,7 +162,7 @@ def make_vla_policy(
     policy_fn, init_carry = make_chunked_policy(variant, replan_every, lockstep)
     cond = lockstep_cond if lockstep else jax.lax.cond
     bb = get_backbone(backbone)
-    cameras = [cam for cam, key in CAMERA_KEYS.items() if key in variant.config.feature_dims]
+    cameras = head_cameras(variant)
     dim = variant.config.image_dim
 
     def init(params, obs, key):
@@ -314,7 +321,8 @@ def vision_env(env, stored: Mapping[str, Any]) -> VisionEnv:
     if isinstance(env, VisionEnv):
         return env
     render_every = int(stored["replan_every"]) if lockstep(stored) else 1
-    return VisionEnv(env, int(stored["image_size"]), int(stored["wrist_size"]), render_every)
+    return VisionEnv(env, int(stored["image_size"]), int(stored["wrist_size"]), render_every,
+                     head_cameras(variant_from_spec(stored["variant"])))
 
 
 def wrist_force(stored: Mapping[str, Any]) -> bool:
@@ -383,7 +391,8 @@ def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path
 
     variant, head, meta = restore_policy(checkpoint)
     sizes = image_sizes(meta)
-    env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"])
+    env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"],
+                    cameras=head_cameras(variant))
     config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta),
                              wrist_force(meta))
     extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep", "wrist_force")}
