@@ -341,7 +341,7 @@ def test_default_run_chunks_and_head_flags():
         fh.build_variant(fh.Args(from_=Path("/nonexistent"), head=fh.Head(width=64)))
 
 
-def test_vision_env_renders_only_the_cameras_its_head_reads(env):
+def test_vision_env_renders_only_the_cameras_its_head_reads():
     """OpenVLA reads the agent view alone: its env renders no wrist image (nor does its artifact ask
     for one); pi0 reads both views."""
     shipped = Path(__file__).resolve().parents[1] / "checkpoints"
