@@ -91,7 +91,10 @@ case $part in
   suite)
     step env_throughput 170 python3 benchmarks/env_throughput.py --scenes desk ground \
       --batches 32768 16384 4096 1024 --steps 20 --c-threads 16 --out "$OUT/env_gpu.json"
-    step train_dqn 150 python3 experiments/train_dqn.py --scene desk --n-demos 100 --dqn.num-envs 4096 \
+    # The GPU DQN recipe (benchmarks/RESULTS.md, session 15): 8 updates per online iteration of 4096
+    # envs (at 1, pickup 67-100 % between seeds), the demonstrations collected in one program run.
+    step train_dqn 150 python3 experiments/train_dqn.py --scene desk --n-demos 100 --collect-batch 100 \
+      --dqn.num-envs 4096 --dqn.updates-per-iteration 8 --dqn.alphas 1.0 \
       --eval-rollouts 100 --out "$RUNS/dqn_gpu" --no-tensorboard
     cp "$RUNS/dqn_gpu/result.json" "$OUT/dqn_gpu.json" 2>/dev/null
     step eval_throughput 120 python3 benchmarks/eval_throughput.py --rollouts 1000 --scenes desk ground \
