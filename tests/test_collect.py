@@ -1,6 +1,8 @@
 """Demonstration collection on the real desk scene: both action labels, images, resumable store."""
 
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -87,6 +89,31 @@ def test_store_config_names_carry_noise_only_when_used(env):
     assert "carry_noise" not in quiet and "quiet_radius" not in quiet
     noisy = collect_demos.Args(expert=ex.ExpertConfig(action_noise=0.05, carry_noise=0.3))
     assert collect_demos.demo_source(noisy, env)[2]["expert"]["carry_noise"] == 0.3
+    assert "preplace_gate" not in quiet
+    wide = collect_demos.Args(expert=ex.ExpertConfig(preplace_gate=3.0))
+    assert collect_demos.demo_source(wide, env)[2]["expert"]["preplace_gate"] == 3.0
+
+
+def test_wider_preplace_gate_starts_the_insertion_sooner(env, episodes):
+    """Replayed through the same observations of a transport (with the collection's keys, so the
+    same waypoint jitter), the expert with the wider pre-place gate turns into the insertion on an
+    earlier frame; both reach the insertion."""
+    ep = episodes[0]
+    _, k_init, k_run = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(CFG.seed), ep.seed), 3)
+    keys = jax.random.split(k_run, CFG.max_steps)
+
+    def first_place_frame(gate):
+        expert = ex.make_expert(env, dataclasses.replace(NOISY, preplace_gate=gate))
+        apply, carry = jax.jit(expert.apply), expert.init(None, _obs(ep, 0), k_init)
+        for t in range(ep.length):
+            carry = apply(None, _obs(ep, t), carry, keys[t])[1]
+            if int(carry.phase) >= ex.PLACE:
+                return t
+        raise AssertionError(f"gate {gate}: no insertion within the episode's {ep.length} frames")
+
+    assert first_place_frame(3.0) < first_place_frame(1.0)
+    with pytest.raises(ValueError, match="preplace_gate=0"):
+        ex.ExpertConfig(preplace_gate=0.0)
 
 
 def test_episodes_record_labels_not_executed_actions(env, episodes):

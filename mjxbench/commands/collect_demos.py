@@ -34,8 +34,11 @@ class Args:
 def demo_source(args: Args, env):
     """-> (policy, its params, what the store's config records about the source)."""
     expert = dataclasses.asdict(args.expert)
-    if not args.expert.carry_noise:  # as stores recorded it before carry noise existed: they stay resumable
+    # Stores record a field added later only when it is used, so the older stores stay resumable.
+    if not args.expert.carry_noise:
         expert = {k: v for k, v in expert.items() if k not in ("carry_noise", "quiet_radius")}
+    if args.expert.preplace_gate == 1.0:
+        expert.pop("preplace_gate")
     info = {"expert": expert}  # an expert store's config as before operators existed
     if args.source == "expert":
         return make_expert(env, args.expert), None, info

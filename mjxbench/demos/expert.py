@@ -55,6 +55,17 @@ class ExpertConfig:
     quiet_radius: float = 0.15
     waypoint_jitter: float = 0.0  # m, per-episode uniform offset of the pre-place waypoint
     release_steps: int = 4
+    # Scale of the pre-place gate: the position and orientation tolerances within which the stand-off
+    # pose counts as reached and the insertion starts (ee_delta: 1 cm and 0.03 rad at 1). Short of the
+    # gate the label is the small correction towards the stand-off. A cloned policy a few degrees off
+    # there imitates that near-zero correction and holds the panel until the episode ends: every ground
+    # failure of the label MLP did so (benchmarks/RESULTS.md, session 15). At 3 the label points into
+    # the insertion from 3 cm and 0.09 rad out, and the expert still inserts on every test placement.
+    preplace_gate: float = 1.0
+
+    def __post_init__(self):
+        if not self.preplace_gate > 0:
+            raise ValueError(f"preplace_gate={self.preplace_gate} must be > 0 (1: the original 1 cm / 0.03 rad gate)")
 
 
 class ExpertCarry(NamedTuple):
@@ -116,6 +127,7 @@ def make_expert(env, cfg: ExpertConfig = ExpertConfig()) -> Policy:
     (approach_pos, approach_rot, lift_pos, pre_pos, pre_rot, place_pos, place_rot, press, suction_gap) = (
         _COARSE if coarse else _FINE
     )
+    pre_pos, pre_rot = pre_pos * cfg.preplace_gate, pre_rot * cfg.preplace_gate
 
     def plan(obs, carry: ExpertCarry):
         """-> (desired cup pos, its noiseless version, desired cup quat, suction command, next carry)."""
