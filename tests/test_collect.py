@@ -32,6 +32,12 @@ def _obs(ep, t):
     return {k: ep[f"obs/{k}"][t] for k in ("force", "joints", "object", "ee", "target", "suction")}
 
 
+def _collection_keys(ep):
+    """(policy init key, per-step keys) the collection gave episode `ep`: a replay draws the same noise."""
+    _, k_init, k_run = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(CFG.seed), ep.seed), 3)
+    return k_init, jax.random.split(k_run, CFG.max_steps)
+
+
 def test_expert_label_is_its_noiseless_intention(env, episodes):
     """Pre-placing with a jittered waypoint and action noise: it executes a perturbed action, but
     its label is what the expert without either would do from the same observation and phase."""
@@ -99,8 +105,7 @@ def test_wider_preplace_gate_starts_the_insertion_sooner(env, episodes):
     same waypoint jitter), the expert with the wider pre-place gate turns into the insertion on an
     earlier frame; both reach the insertion."""
     ep = episodes[0]
-    _, k_init, k_run = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(CFG.seed), ep.seed), 3)
-    keys = jax.random.split(k_run, CFG.max_steps)
+    k_init, keys = _collection_keys(ep)
 
     def first_place_frame(gate):
         expert = ex.make_expert(env, dataclasses.replace(NOISY, preplace_gate=gate))
@@ -120,11 +125,10 @@ def test_episodes_record_labels_not_executed_actions(env, episodes):
     """Replaying the noisy expert through a stored episode's observations (same keys as the
     collection) reproduces its executed actions; the store holds the labels, which differ."""
     ep = episodes[0]
-    k_reset, k_init, k_run = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(CFG.seed), ep.seed), 3)
+    k_init, keys = _collection_keys(ep)
     noisy = ex.make_expert(env, NOISY)
     apply = jax.jit(noisy.apply)
     carry = noisy.init(None, _obs(ep, 0), k_init)
-    keys = jax.random.split(k_run, CFG.max_steps)
     executed, labels = [], []
     for t in range(ep.length):
         action, carry = apply(None, _obs(ep, t), carry, keys[t])

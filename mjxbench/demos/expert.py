@@ -60,7 +60,7 @@ class ExpertConfig:
     # gate the label is the small correction towards the stand-off. A cloned policy a few degrees off
     # there imitates that near-zero correction and holds the panel until the episode ends: every ground
     # failure of the label MLP did so (benchmarks/RESULTS.md, session 15). At 3 the label points into
-    # the insertion from 3 cm and 0.09 rad out, and the expert still inserts on every test placement.
+    # the insertion from 3 cm and 0.09 rad out, and the expert still aligns on 100 of 100 ground test placements.
     preplace_gate: float = 1.0
 
     def __post_init__(self):
