@@ -183,7 +183,7 @@ def test_grid_runs_every_setting_as_the_evaluator_runs_it():
 
 def test_grid_chunks_are_as_few_as_the_cap_allows_and_pad_least():
     assert grid.chunk_plan(60, 20, 2, 256) == (20, 3)  # the default sweep: 3 runs, no copies (was 3 x 24)
-    assert grid.chunk_plan(9, 50, 2, 256) == (10, 1)  # robustness' 9 magnitudes: one copy, for the 2 devices
+    assert grid.chunk_plan(5, 50, 2, 256) == (6, 1)  # robustness' 5 magnitudes: one copy, for the 2 devices
     for n, rollouts, n_dev, cap in [(1, 1, 1, 1), (7, 3, 2, 8), (100, 50, 2, 256), (5, 256, 1, 256), (13, 4, 4, 16)]:
         per_run, chunks = grid.chunk_plan(n, rollouts, n_dev, cap)
         assert per_run % n_dev == 0 and per_run // n_dev * rollouts <= max(cap, rollouts)

@@ -185,3 +185,22 @@ def test_store_resumes_where_it_stopped(tmp_path):
     assert "batch_size" not in ds.config
     with pytest.raises(ValueError, match="scene|config"):
         collect_demos.collect_to_store(collect_demos.Args(**{**args.__dict__, "scene": "ground", "n_demos": 4}))
+
+
+def test_store_starts_from_a_smaller_one_of_the_same_setup(tmp_path):
+    args = collect_demos.Args(scene="desk", n_demos=2, out=tmp_path / "desk2", collect=CollectConfig(batch_size=2, max_steps=100))
+    collect_demos.collect_to_store(args)
+    first = [(ep.seed, ep["obs/joints"].sum()) for ep in Dataset(args.out)]
+    larger = collect_demos.Args(**{**args.__dict__, "n_demos": 3, "out": tmp_path / "desk3", "start_from": args.out})
+    collect_demos.collect_to_store(larger)
+    ds = Dataset(larger.out)
+    assert [(ep.seed, ep["obs/joints"].sum()) for ep in ds][:2] == first
+    # The copy's session, then one that collected the third episode only.
+    assert [p["first_index"] for p in ds.provenance] == [0, 2]
+    # A store of another setup, or of more episodes than asked for, is not copied.
+    other = dataclasses.replace(larger, out=tmp_path / "other3")
+    collect_demos.start_from_store(other, {**ds.config, "max_steps": 99})
+    collect_demos.start_from_store(dataclasses.replace(other, n_demos=1), ds.config)
+    assert not other.out.exists()
+    collect_demos.start_from_store(other, ds.config)
+    assert len(Dataset(other.out)) == 2

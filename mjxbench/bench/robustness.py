@@ -27,7 +27,9 @@ from mjxbench.policies import artifact
 
 @dataclasses.dataclass(frozen=True)
 class RobustnessConfig:
-    magnitudes: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # x the training range
+    # x the training range: five steps from none to twice it, as the committed curves (nine cost the
+    # default protocol about 10 min more on 2 cores).
+    magnitudes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0)
     eval_rollouts: int = 50  # test placements per magnitude (the paper's protocol: 50 per cell)
     seed: int = 0  # of the test placement stream
     perturbation: str = "paper"  # the range m = 1 means

@@ -169,7 +169,7 @@ def add_rows(out: pathlib.Path, vla_curves: dict[str, dict], summary_extra: dict
 class Args:
     out: pathlib.Path = pathlib.Path("results/robustness")  # holds the RL rows' robustness.json
     policies: pathlib.Path = pathlib.Path("checkpoints")
-    robustness: robustness.RobustnessConfig = robustness.RobustnessConfig(magnitudes=(0.0, 0.5, 1.0, 1.5, 2.0))
+    robustness: robustness.RobustnessConfig = robustness.RobustnessConfig()
     vla: VLARobustnessConfig = VLARobustnessConfig()
     redraw: bool = False  # only redraw robustness.{md,png} from the VLA rows' JSONs in --out (no evaluation)
 

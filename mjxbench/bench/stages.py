@@ -65,14 +65,18 @@ RL_DEMO_REQUIRE = {"ground": "pickup"}
 
 def collect(args, scene: str, n: int, action_space: str, images: bool = False,
             require: str = "align") -> pathlib.Path:
-    """A scripted-expert demonstration store under <data>/ (resumed or reused by a rerun)."""
-    name = f"{scene}{n}_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
+    """A scripted-expert demonstration store <data>/<scene><n><kind> (resumed or reused by a rerun). Its
+    first episodes are those of a smaller store of the same kind (Stage I's 100 of the sweep's 200): a new
+    one starts as a copy of the largest such store there and collects only the rest."""
+    kind = f"_{action_space}" + ("_images" if images else "") + ("" if require == "align" else f"_{require}")
     # Stage II as finetune_flow_head.py collects: 64 px cameras, 200-step scans (ground needs ~110).
     cfg = (CollectConfig(batch_size=min(n, args.image_collect_batch), max_steps=200, image_size=64) if images
            else CollectConfig(require=require))
-    return collect_demos.collect_to_store(collect_demos.Args(scene=scene, n_demos=n, out=args.data / name,
-                                                             action_space=action_space, collect=cfg,
-                                                             expert=args.demo_expert))
+    smaller = [int(count) for p in args.data.glob(f"{scene}*{kind}")
+               if (count := p.name[len(scene):len(p.name) - len(kind)]).isdigit() and int(count) < n]
+    return collect_demos.collect_to_store(collect_demos.Args(
+        scene=scene, n_demos=n, out=args.data / f"{scene}{n}{kind}", action_space=action_space, collect=cfg,
+        expert=args.demo_expert, start_from=args.data / f"{scene}{max(smaller)}{kind}" if smaller else None))
 
 
 def stage2_demos(args, scene: str) -> int:

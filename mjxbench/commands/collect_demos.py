@@ -4,6 +4,7 @@ Usage and what the command writes: experiments/collect_demos.py.
 """
 
 import dataclasses
+import shutil
 import time
 from pathlib import Path
 from typing import Literal
@@ -12,7 +13,7 @@ from tqdm import tqdm
 
 import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.demos.collect import CollectConfig, Collector, scene_config
-from mjxbench.demos.dataset import Dataset, EpisodeWriter
+from mjxbench.demos.dataset import Dataset, EpisodeWriter, same_setup
 from mjxbench.demos.expert import ExpertConfig, make_expert
 from mjxbench.demos.operator import PRESETS, OperatorConfig, make_operator
 from mjxbench.envs import make
@@ -29,6 +30,9 @@ class Args:
     expert: ExpertConfig = ExpertConfig(action_noise=0.05, waypoint_jitter=0.01)
     source: Literal["expert", "operator"] = "expert"
     operator: OperatorConfig = PRESETS["typical"]  # --source operator: its habits (default: the typical preset)
+    # A store of the same scene and setup whose episodes are this one's first (a smaller store of the same
+    # stream): when --out does not exist yet it starts as a copy of it and collects only the rest.
+    start_from: Path | None = None
 
 
 def demo_source(args: Args, env):
@@ -45,11 +49,25 @@ def demo_source(args: Args, env):
     info.update(source="operator", operator=dataclasses.asdict(args.operator))
     return make_operator(env, args.expert), args.operator.params(), info
 
+def start_from_store(args: Args, config: dict) -> None:
+    earlier = Dataset(args.start_from)
+    if not same_setup(args.start_from, args.scene, config):
+        print(f"{args.start_from} was collected with another setup: collecting {args.out} from the start")
+    elif len(earlier) > args.n_demos:
+        print(f"{args.start_from} holds {len(earlier)} episodes, more than --n-demos {args.n_demos}: collecting "
+              f"{args.out} from the start")
+    else:
+        shutil.copytree(args.start_from, args.out)
+        print(f"{args.out} starts with a copy of the {len(earlier)} episodes of {args.start_from}")
+
+
 def collect_to_store(args: Args) -> Path:
     env = make(args.scene, action_space=args.action_space, perturbation=args.perturbation)
     policy, params, source = demo_source(args, env)
     collector = Collector(env, policy, params, args.collect)
     config = {**scene_config(env, args.collect), **source}
+    if args.start_from is not None and not args.out.exists():
+        start_from_store(args, config)
     # The batch size and devices only change how the episodes were collected, not what they hold:
     # provenance, so a store collected 10 at a time resumes 50 at a time (e.g. on a GPU).
     with EpisodeWriter(args.out, args.scene, config, provenance=provenance(args)) as writer:

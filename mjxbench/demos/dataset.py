@@ -386,6 +386,27 @@ def _read_index(root: Path) -> tuple[list[dict], int]:
     return sorted(entries, key=lambda e: e["index"]), committed
 
 
+def setup_differences(meta: Mapping[str, Any], scene: str, config: Mapping[str, Any]) -> list[str]:
+    """What differs between a store's meta and a collection's scene and JSON config (empty: the same)."""
+    diffs = []
+    if meta["scene"] != scene:
+        diffs.append(f"scene: store has {meta['scene']!r}, writer got {scene!r}")
+    if meta["config"] != config:
+        old, new = meta["config"], config
+        changed = [
+            f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
+            for k in sorted(set(old) | set(new))
+            if old.get(k, "<absent>") != new.get(k, "<absent>")
+        ]
+        diffs.append("config differs in " + ", ".join(changed))
+    return diffs
+
+
+def same_setup(root: Path, scene: str, config: Mapping[str, Any] | Any) -> bool:
+    """Whether the store at `root` was collected with this scene and config (so it resumes with them)."""
+    return not setup_differences(_read_meta(Path(root)), scene, _to_json(config, "config"))
+
+
 def _read_meta(root: Path) -> dict:
     path = root / META_FILE
     if not path.is_file():
@@ -463,17 +484,7 @@ class EpisodeWriter:
         if meta_path.exists():
             meta = _read_meta(self.path)
             self._provenance = list(meta.get("provenance", []))
-            diffs = []
-            if meta["scene"] != self.scene:
-                diffs.append(f"scene: store has {meta['scene']!r}, writer got {self.scene!r}")
-            if meta["config"] != self.config:
-                old, new = meta["config"], self.config
-                changed = [
-                    f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
-                    for k in sorted(set(old) | set(new))
-                    if old.get(k, "<absent>") != new.get(k, "<absent>")
-                ]
-                diffs.append("config differs in " + ", ".join(changed))
+            diffs = setup_differences(meta, self.scene, self.config)
             if diffs:
                 raise ValueError(
                     f"{self.path} was collected with another setup; "
