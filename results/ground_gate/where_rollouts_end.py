@@ -17,7 +17,8 @@ import numpy as np
 
 from mjxbench import policies
 from mjxbench.bench.robustness import RobustnessConfig, policy_env
-from mjxbench.envs.rotations import quat_angle, quat_to_mat
+from mjxbench.envs.rotations import quat_to_mat
+from mjxbench.envs.success import orientation_error
 from mjxbench.eval.evaluator import make_rollout, rollout_keys
 
 
@@ -32,7 +33,9 @@ def main(path: str, n: int = 16) -> None:
         obs = {k: np.asarray(traj["obs"][k][i, last]) for k in ("object", "target", "suction")}
         target_rot = np.asarray(quat_to_mat(jnp.asarray(obs["target"][3:])))
         offset = target_rot.T @ (obs["object"][:3] - obs["target"][:3])
-        angle = np.degrees(float(quat_angle(jnp.asarray(obs["object"][3:]), jnp.asarray(obs["target"][3:]))))
+        # As the align predicate measures it: up to the panel's 180-degree symmetry about its normal.
+        angle = np.degrees(float(orientation_error(jnp.asarray(obs["object"][3:]), jnp.asarray(obs["target"][3:]),
+                                                   env.task.symmetric_yaw)))
         stages = " ".join(f"{s} {int(np.asarray(outcomes[s])[i])}" for s in ("pickup", "place", "align"))
         print(f"{i:2d} steps {last + 1:3d}  {stages}  offset (cm, target frame) {np.round(100 * offset, 1)}  "
               f"angle {angle:4.1f} deg  held {bool(obs['suction'][1] > 0.5)}")
