@@ -31,6 +31,7 @@ import mjxbench  # noqa: F401  (CPU XLA flags before JAX starts)
 from mjxbench.agents.dqn import DQNConfig
 from mjxbench.agents.mlp_bc import BCConfig
 from mjxbench.bench.modality import ComparisonArgs, arm_row, write_comparison
+from mjxbench.bench.stages import run
 from mjxbench.commands import train_dqn, train_mlp
 from mjxbench.demos.filters import SmoothingConfig
 from mjxbench.learn.loop import run_cli
@@ -58,11 +59,13 @@ def arm_run(args: Args, image: bool, out: pathlib.Path) -> tuple[dict, int]:
                   out=out, episode_steps=args.episode_steps, eval_rollouts=args.eval_rollouts, eval_seed=args.eval_seed,
                   tensorboard=False)
     if args.learner == "mlp":
-        result = train_mlp.main(train_mlp.Args(**shared, demo_action_space="joint_delta", action_space="joint_delta",
-                                               bc=dataclasses.replace(args.bc, agent_image=image)))
+        result = run(args, out.name, train_mlp.main,
+                     train_mlp.Args(**shared, demo_action_space="joint_delta", action_space="joint_delta",
+                                    bc=dataclasses.replace(args.bc, agent_image=image)))
         size_key = "inputs"
     else:
-        result = train_dqn.main(train_dqn.Args(**shared, dqn=dataclasses.replace(args.dqn, agent_image=image)))
+        result = run(args, out.name, train_dqn.main,
+                     train_dqn.Args(**shared, dqn=dataclasses.replace(args.dqn, agent_image=image)))
         size_key = "features"
     return result, int(artifact.read_spec(result["artifact"]).config[size_key])
 

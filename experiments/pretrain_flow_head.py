@@ -144,7 +144,7 @@ def stage_corpus(args: Args) -> list[dict]:
 
 
 def build_variant(args: Args):
-    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.wrist_force),
+    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state),
                         **args.head.overrides(args.variant))
 
 
@@ -162,7 +162,7 @@ def stage_pretrain(args: Args) -> pathlib.Path:
     head, trained = _fit(variant, frames, None, args.pretrain, args.out / "pretrain", meta, args.data, args.demo_seed)
     policy_meta = {"scene": args.scene, "image_size": args.image_size, "wrist_size": args.image_size,
                    "backbone": args.data.backbone, "replan_every": replan_every(args), "lockstep": True,
-                   "wrist_force": args.data.wrist_force,
+                   "extra_state": list(args.data.extra_state),
                    "instruction": get_task(args.scene).instruction, "pretrained_on": "generated task corpus",
                    "held_out": ["desk", "ground"], "corpus_tasks": len(stores), "corpus_episodes": frames.n_episodes,
                    "corpus_frames": len(frames), "train_steps": args.pretrain.steps, **_summary(trained),
@@ -180,7 +180,7 @@ def eval_setup(args: Args, variant):
     env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation="paper"), args.image_size,
                     render_every=replan_every(args), cameras=head_cameras(variant))
     policy = make_vla_policy(variant, replan_every(args), args.data.backbone,
-                             {"agent": args.image_size, "wrist": args.image_size}, wrist_force=args.data.wrist_force)
+                             {"agent": args.image_size, "wrist": args.image_size}, extra_state=args.data.extra_state)
     shared = vla_params(None, env.task.instruction, args.data.backbone)
     del shared["head"]
     return env, policy, shared

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from mjxbench.eval.stats import aggregate_seeds, beta_posterior_interval, rate_with_ci, wilson_interval
+from mjxbench.eval.stats import aggregate_seeds, beta_posterior_interval, paired_test, rate_with_ci, wilson_interval
 
 Z95 = 1.959963984540054  # standard normal 97.5% quantile
 
@@ -171,3 +171,32 @@ def test_bootstrap_interval_width_shrinks_with_seeds():
     width = lambda o: o["mean_ci"][1] - o["mean_ci"][0]
     assert width(many) < width(few)
     assert not math.isclose(width(few), 0.0)
+
+
+def test_paired_test_counts_only_the_discordant_placements():
+    a = np.array([1, 1, 1, 0, 0, 1], bool)
+    b = np.array([1, 0, 0, 0, 1, 1], bool)
+    out = paired_test(a, b)
+    assert (out["only_a"], out["only_b"]) == (2, 1)
+    assert out["p"] == pytest.approx(1.0)  # 2 of 3 discordant pairs: no evidence
+    # Ten placements only A succeeds on and none only B: p = 2 * 0.5**10, whatever the agreeing ones.
+    lopsided = paired_test(np.r_[np.ones(10), np.ones(40)], np.r_[np.zeros(10), np.ones(40)])
+    assert lopsided == {"only_a": 10, "only_b": 0, "p": pytest.approx(2 * 0.5**10)}
+    assert paired_test(a, a) == {"only_a": 0, "only_b": 0, "p": 1.0}
+    with pytest.raises(ValueError, match="same placements"):
+        paired_test(a, b[:-1])
+
+
+def test_modality_table_pairs_each_arm_with_the_first():
+    from mjxbench.bench.modality import arm_row, table
+
+    def result(place):
+        n = len(place)
+        rates = {s: {"rate": float(np.mean(place)), "ci": [0.0, 1.0], "n": n} for s in ("pickup", "place", "align")}
+        return {**rates, "final_train_loss": 0.1, "final_val_loss": 0.2,
+                "per_rollout": {s: list(place) for s in ("pickup", "place", "align")}}
+
+    rows = [arm_row("default", 10, result([True] * 2 + [False] * 8)), arm_row("object+target", 28, result([True] * 10))]
+    md = table({"learner": "pi0", "scene": "desk", "n_demos": 30, "rows": rows})
+    assert md.splitlines()[2].endswith("| - |")
+    assert "place 0 / 8 (p=0.01), align 0 / 8 (p=0.01)" in md.splitlines()[3]

@@ -22,6 +22,7 @@ from mjxbench.policies import artifact
 from mjxbench.vla.policy import (
     VisionEnv,
     export_artifact,
+    extra_state,
     head_cameras,
     load_policy,
     make_vla_policy,
@@ -232,38 +233,54 @@ def test_policy_runs_in_the_evaluator(trained, env, tmp_path):
     assert all(np.isfinite(result["per_rollout"]["final_distance"]))
 
 
-def test_wrist_force_input_round_trips(store, frames, env, trained, tmp_path):
-    """DataConfig.wrist_force appends the wrist force/torque to the head's state; the policy reads
-    obs["force"] and its artifact records the input, so the loaded policy acts on it."""
-    cfg = vdata.DataConfig(wrist_force=True)
-    forced = vdata.load_frames(store, None, cfg)
-    assert forced.state.shape == (len(frames), vdata.state_dim(True)) == (len(frames), vdata.STATE_DIM + 6)
-    np.testing.assert_array_equal(forced.state[:, : vdata.STATE_DIM], frames.state)
-    raw = np.concatenate([store.load(p, ["obs/force"])["obs/force"] for p in range(len(store))])
-    np.testing.assert_allclose(forced.state[:, vdata.STATE_DIM :], raw)
-    assert np.abs(raw).max() > 0  # the sensor reads the cup and panel
-    variant = make_variant("pi0", **{**TINY, "state_dim": vdata.state_dim(True)})
-    with pytest.raises(ValueError, match="DataConfig.wrist_force=True"):
+def test_extra_state_inputs_round_trip(store, frames, env, trained, tmp_path):
+    """DataConfig.extra_state appends the wrist force/torque and the panel's and fixture's poses to
+    the head's state; the policy reads those obs keys and its artifact records them, so the loaded
+    policy acts on them. A policy stored before the key with wrist_force=True reads the force."""
+    extra = ("force", "object", "target")
+    cfg = vdata.DataConfig(extra_state=extra)
+    wide = vdata.load_frames(store, None, cfg)
+    assert wide.state.shape == (len(frames), vdata.state_dim(extra)) == (len(frames), vdata.STATE_DIM + 24)
+    np.testing.assert_array_equal(wide.state[:, : vdata.STATE_DIM], frames.state)
+    raw = {k: np.concatenate([store.load(p, [f"obs/{k}"])[f"obs/{k}"] for p in range(len(store))]) for k in extra}
+    force, obj, target = np.split(wide.state[:, vdata.STATE_DIM :], [6, 15], axis=1)
+    np.testing.assert_allclose(force, raw["force"])
+    assert np.abs(raw["force"]).max() > 0  # the sensor reads the cup and panel
+    for pose, recorded in ((obj, raw["object"]), (target, raw["target"])):
+        np.testing.assert_allclose(pose[:, :3], recorded[:, :3])
+        columns = pose[:, 3:].reshape(-1, 2, 3)  # two orthonormal rotation columns
+        np.testing.assert_allclose(np.einsum("nij,nkj->nik", columns, columns), np.broadcast_to(np.eye(2), (len(pose), 2, 2)), atol=1e-5)
+    assert np.ptp(raw["object"][:, 2]) > 0.05  # the panel is lifted in the demos
+    with pytest.raises(ValueError, match="extra_state=\\('joints',\\).*one of"):
+        vdata.DataConfig(extra_state=("joints",))
+    with pytest.raises(ValueError, match="at most once"):
+        vdata.DataConfig(extra_state=("force", "force"))
+    variant = make_variant("pi0", **{**TINY, "state_dim": vdata.state_dim(extra)})
+    with pytest.raises(ValueError, match="DataConfig.extra_state as the head was trained"):
         vdata.training_batch(frames, variant, *vdata.fit_normalizers(frames))
-    with pytest.raises(ValueError, match="wrist_force=False.*--data.no-wrist-force"):
+    with pytest.raises(ValueError, match="extra_state=\\(\\).*--data.extra-state force object target"):
         finetune_flow_head.build_variant(finetune_flow_head.Args(from_=trained["policy_dir"], data=cfg))
-    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), *vdata.fit_normalizers(forced, cfg))
+    assert extra_state({"wrist_force": True}) == ("force",) and extra_state({}) == ()
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), *vdata.fit_normalizers(wide, cfg))
     meta = {"scene": "desk", "image_size": SIZE, "wrist_size": SIZE, "backbone": "efficientnet_lite0",
-            "replan_every": 4, "lockstep": True, "wrist_force": True}
+            "replan_every": 4, "lockstep": True, "extra_state": list(extra)}
     save_policy(tmp_path / "policy", 0, variant, head, meta)
     path = export_artifact(tmp_path / "policy", tmp_path / "artifact")
     spec = artifact.read_spec(path)
-    assert spec.config["wrist_force"] is True and "force" in spec.obs_spec
-    assert restore_policy(path)[0].config.state_dim == vdata.STATE_DIM + 6
+    assert spec.config["extra_state"] == list(extra) and {"force", "object", "target"} <= set(spec.obs_spec)
+    assert restore_policy(path)[0].config.state_dim == vdata.STATE_DIM + 24
     vision_env = artifact.env_for(path, env)
     policy, params = artifact.load(path, vision_env)
     obs = jax.jit(vision_env.reset)(jax.random.PRNGKey(0)).obs
     key = jax.random.PRNGKey(1)
     carry = policy.init(params, obs, key)
     apply = jax.jit(policy.apply)
-    # Same images, pose and noise: only the wrist reading differs, so only it moves the action.
+    # Same images, cup pose and noise: only the extra reading differs, so only it moves the action.
     pushed = {**obs, "force": obs["force"] + np.array([0.0, 0.0, -30.0, 0.0, 0.0, 2.0], np.float32)}
-    assert not np.allclose(apply(params, obs, carry, key)[0], apply(params, pushed, carry, key)[0])
+    moved = {**obs, "object": obs["object"] + np.array([0.1, -0.1, 0.05, 0, 0, 0, 0], np.float32)}
+    acted = apply(params, obs, carry, key)[0]
+    assert not np.allclose(acted, apply(params, pushed, carry, key)[0])
+    assert not np.allclose(acted, apply(params, moved, carry, key)[0])
 
 
 def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):

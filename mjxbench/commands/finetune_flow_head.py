@@ -28,7 +28,7 @@ from mjxbench.provenance import provenance, write_result_json
 from mjxbench.vla import data as vdata
 from mjxbench.policies.artifact import ARTIFACT_DIR
 from mjxbench.vla.policy import (POLICY_DIR, VisionEnv, export_artifact, head_cameras, make_vla_policy, restore_policy, save_policy,
-                                 vla_params, wrist_force)
+                                 vla_params, extra_state)
 from mjxbench.vla.train import TrainConfig, check_lora_rank, fit
 from mjxbench.vla.variants import make_policy_params, make_variant
 
@@ -121,7 +121,7 @@ def build_variant(args: Args):
                 f"--lora-rank {args.train.lora_rank} trains adapters on a frozen, already trained head: "
                 "pass --from CHECKPOINT (a head trained on another scene), or drop --lora-rank"
             )
-        variant = make_variant(args.variant, state_dim=vdata.state_dim(args.data.wrist_force),
+        variant = make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state),
                                **args.head.overrides(args.variant))
         return variant, None, None, replan
     if args.head.explicit():
@@ -130,11 +130,11 @@ def build_variant(args: Args):
             f"{args.from_}; drop the --head flags"
         )
     variant, head, meta = restore_policy(args.from_, expect_variant=args.variant)
-    if wrist_force(meta) != args.data.wrist_force:
+    if extra_state(meta) != args.data.extra_state:
         raise ValueError(
-            f"{args.from_} was trained with wrist_force={wrist_force(meta)}, this run has --data.wrist-force "
-            f"{args.data.wrist_force}: an adapted head keeps its inputs; pass "
-            f"--data.{'wrist-force' if wrist_force(meta) else 'no-wrist-force'}"
+            f"{args.from_} was trained with extra_state={extra_state(meta)}, this run has --data.extra-state "
+            f"{' '.join(args.data.extra_state) or '(none)'}: an adapted head keeps its inputs; pass "
+            f"--data.extra-state {' '.join(extra_state(meta))}"
         )
     if args.train.lora_rank:
         check_lora_rank(head["model"], args.train.lora_rank)
@@ -210,7 +210,7 @@ def main(args: Args) -> dict:
         "backbone": args.data.backbone,
         "replan_every": replan_every,
         "lockstep": True,  # evaluated with lockstep replanning and rendering (policy.lockstep)
-        "wrist_force": args.data.wrist_force,
+        "extra_state": list(args.data.extra_state),
         "instruction": ds.instructions[0],
         "n_demos": n_demos,
         "train_steps": args.train.steps,
@@ -236,7 +236,7 @@ def main(args: Args) -> dict:
 
     env = VisionEnv(make(args.scene, action_space="ee_delta", perturbation=args.perturbation), sizes["agent"],
                     sizes["wrist"], render_every=replan_every, cameras=head_cameras(variant))
-    policy = make_vla_policy(variant, replan_every, args.data.backbone, sizes, wrist_force=args.data.wrist_force)
+    policy = make_vla_policy(variant, replan_every, args.data.backbone, sizes, extra_state=args.data.extra_state)
     params = vla_params(head, env.task.instruction, args.data.backbone)
     latency = chunk_latency(policy, params, jax.jit(env.reset)(jax.random.PRNGKey(0)).obs, args.latency_calls)
     max_steps = args.eval_max_steps or min(2 * max(frames.lengths), env.episode_steps)

@@ -89,6 +89,23 @@ def rate_with_ci(outcomes, confidence: float = 0.95) -> dict:
     }
 
 
+def paired_test(a, b) -> dict:
+    """Two policies' per-rollout outcomes on the same placements: {"only_a", "only_b", "p"}.
+
+    Rollouts of two policies on one placement are not independent draws, so the comparison is on
+    the discordant placements (one succeeded, the other failed): the exact two-sided McNemar test,
+    a binomial test of only_a against only_a + only_b. The rates' intervals can overlap while the
+    pairs still separate the policies.
+    """
+    x, y = np.asarray(a), np.asarray(b)
+    if x.ndim != 1 or x.shape != y.shape:
+        raise ValueError(f"paired outcomes need two 1-D arrays over the same placements; got shapes {x.shape} and {y.shape}")
+    x, y = x.astype(bool), y.astype(bool)
+    only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
+    p = float(sps.binomtest(only_a, only_a + only_b).pvalue) if only_a + only_b else 1.0
+    return {"only_a": only_a, "only_b": only_b, "p": p}
+
+
 def aggregate_seeds(per_seed_rates, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
     """Aggregate success rates over training seeds (and tasks), rliable style.
 

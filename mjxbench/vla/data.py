@@ -7,7 +7,7 @@ An episode store (`mjxbench.demos.dataset`) recorded with camera images becomes,
   manifest of the episodes it covers, so a store that grew or a smaller selection reuses it);
 - the instruction's sentence embedding (``mjxbench.vla.text``);
 - the proprio state :func:`proprio` (cup position, orientation, suction command; ``STATE_DIM``),
-  with ``DataConfig.wrist_force`` also the wrist force/torque sensor (``FORCE_DIM`` more);
+  followed by the observations ``DataConfig.extra_state`` names (:data:`EXTRA_STATE`);
 - the previous action (zeros at the episode start, as the chunked policy's carry);
 - a subtask phase label for pi0.5 (:func:`phase_labels`);
 
@@ -21,7 +21,7 @@ import dataclasses
 import json
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import jax
@@ -60,9 +60,12 @@ ACTION_DIM = 7
 # one to the other; whether the panel is attached is not recorded in the store (the wrist camera
 # shows it).
 STATE_DIM = 10
-# The wrist force/torque sensor (obs "force": fx, fy, fz, tx, ty, tz), appended to the state when
-# DataConfig.wrist_force is set: the modality the RL agents' observation has and the heads lack.
-FORCE_DIM = 6
+# Observations DataConfig.extra_state may append to the state, with their encoded sizes:
+# "force", the wrist force/torque sensor (fx, fy, fz, tx, ty, tz), the modality the RL agents'
+# observation has and the heads lack; "object" and "target", the panel's and the fixture's poses
+# (position and two rotation columns, as the cup's), which the MLP and DQN read and a head
+# otherwise has to find in its images.
+EXTRA_STATE = {"force": 6, "object": 9, "target": 9}
 _SUCTION = 6  # action column of the suction command
 
 
@@ -77,9 +80,10 @@ class DataConfig:
     min_half_range: float = 0.05
     val_fraction: float = 0.1  # episodes held out for the validation loss (0: none)
     feature_batch: int = 64  # images per backbone call while caching
-    # Append the wrist force/torque (FORCE_DIM) to the state: the head's state_dim becomes
-    # state_dim(cfg) and the policy reads obs["force"] (recorded in its checkpoint and artifact).
-    wrist_force: bool = False
+    # Observations appended to the state, in this order (keys of EXTRA_STATE): the head's
+    # state_dim becomes state_dim(extra_state) and the policy reads those obs keys (recorded in its
+    # checkpoint and artifact).
+    extra_state: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.place_radius <= 0:
@@ -90,6 +94,18 @@ class DataConfig:
             raise ValueError(f"DataConfig.val_fraction={self.val_fraction} must be in [0, 1).")
         if self.feature_batch < 1:
             raise ValueError(f"DataConfig.feature_batch={self.feature_batch} must be >= 1.")
+        check_extra_state(self.extra_state)
+
+
+def check_extra_state(extra_state: Sequence[str]) -> tuple[str, ...]:
+    """``extra_state`` as a tuple; refuses a key EXTRA_STATE lacks or a repeated one."""
+    unknown = [k for k in extra_state if k not in EXTRA_STATE]
+    if unknown or len(set(extra_state)) != len(extra_state):
+        raise ValueError(
+            f"DataConfig.extra_state={tuple(extra_state)}: each entry must be one of {tuple(EXTRA_STATE)}, "
+            f"at most once (e.g. --data.extra-state force object)"
+        )
+    return tuple(extra_state)
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,24 +113,29 @@ class DataConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def state_dim(wrist_force: bool) -> int:
-    """Size of the state :func:`proprio` builds (with or without the wrist force/torque)."""
-    return STATE_DIM + FORCE_DIM * bool(wrist_force)
+def state_dim(extra_state: Sequence[str] = ()) -> int:
+    """Size of the state :func:`proprio` builds with the observations ``extra_state`` names."""
+    return STATE_DIM + sum(EXTRA_STATE[k] for k in check_extra_state(extra_state))
 
 
-def proprio(ee: jax.Array, suction_cmd: jax.Array, force: jax.Array | None = None) -> jax.Array:
-    """(..., state_dim) state from the cup pose ee (..., 7: pos, quat wxyz), suction (...,) and,
-    when given, the wrist force/torque (..., FORCE_DIM) appended last."""
-    rot = quat_to_mat(jnp.asarray(ee[..., 3:]))
-    parts = [jnp.asarray(ee[..., :3]), rot[..., :, 0], rot[..., :, 1], jnp.asarray(suction_cmd)[..., None]]
-    if force is not None:
-        parts.append(jnp.asarray(force, jnp.float32))
-    return jnp.concatenate(parts, axis=-1).astype(jnp.float32)
+def _pose(pose: jax.Array) -> list[jax.Array]:
+    # The quaternion's sign is arbitrary (see STATE_DIM): two rotation columns instead.
+    rot = quat_to_mat(jnp.asarray(pose[..., 3:]))
+    return [jnp.asarray(pose[..., :3]), rot[..., :, 0], rot[..., :, 1]]
 
 
-def obs_state(obs: dict, wrist_force: bool = False) -> jax.Array:
+def proprio(ee: jax.Array, suction_cmd: jax.Array, extra: Mapping[str, jax.Array] | None = None) -> jax.Array:
+    """(..., state_dim) state from the cup pose ee (..., 7: pos, quat wxyz), suction (...,) and the
+    ``extra`` observations in their order (EXTRA_STATE keys: force (..., 6), poses (..., 7))."""
+    parts = [*_pose(ee), jnp.asarray(suction_cmd)[..., None]]
+    for key, value in (extra or {}).items():
+        parts.extend([jnp.asarray(value)] if key == "force" else _pose(value))
+    return jnp.concatenate([jnp.asarray(p, jnp.float32) for p in parts], axis=-1)
+
+
+def obs_state(obs: dict, extra_state: Sequence[str] = ()) -> jax.Array:
     """The state of an env observation (obs["suction"][0] is the command in force)."""
-    return proprio(obs["ee"], obs["suction"][..., 0], obs["force"] if wrist_force else None)
+    return proprio(obs["ee"], obs["suction"][..., 0], {k: obs[k] for k in extra_state})
 
 
 def previous_actions(actions: np.ndarray) -> np.ndarray:
@@ -286,20 +307,23 @@ def load_frames(ds: Dataset, n: int | None = None, cfg: DataConfig = DataConfig(
     feats = cached_features(ds, positions, cfg)
     texts = [ds.instructions[p] for p in positions]
     table = dict(zip(dict.fromkeys(texts), embed_instructions(list(dict.fromkeys(texts))), strict=True))
-    parts = {k: [] for k in ("instruction", "ee", "suction", "force", "action", "prev_action", "phase")}
+    extra = cfg.extra_state
+    parts = {k: [] for k in ("instruction", "ee", "suction", *extra, "action", "prev_action", "phase")}
+    fields = ["obs/ee", "obs/suction", "obs/object", "action/ee_delta", "stage/pickup"]
+    fields += [f"obs/{k}" for k in extra if f"obs/{k}" not in fields]
     for p in tqdm(positions, desc=f"load demos {ds.path.name}", unit="ep", leave=False):
-        ep = ds.load(p, ["obs/ee", "obs/suction", "obs/object", "obs/force", "action/ee_delta", "stage/pickup"])
+        ep = ds.load(p, fields)
         parts["instruction"].append(np.broadcast_to(table[texts[p]], (ep.length, table[texts[p]].shape[-1])))
         parts["ee"].append(ep["obs/ee"])
         parts["suction"].append(suction_command(ep))
-        parts["force"].append(ep["obs/force"])
+        for k in extra:
+            parts[k].append(ep[f"obs/{k}"])
         parts["action"].append(ep["action/ee_delta"].astype(np.float32))
         parts["prev_action"].append(previous_actions(ep["action/ee_delta"]))
         parts["phase"].append(phase_labels(ep, cfg.place_radius))
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     # One call over all frames: per-episode calls would compile the jnp ops once per length.
-    force = arrays.pop("force")
-    state = np.asarray(proprio(arrays.pop("ee"), arrays.pop("suction"), force if cfg.wrist_force else None))
+    state = np.asarray(proprio(arrays.pop("ee"), arrays.pop("suction"), {k: arrays.pop(k) for k in extra}))
     return Frames(
         agent_image=feats["agent"],
         wrist_image=feats["wrist"],
@@ -349,7 +373,7 @@ def training_batch(
         raise ValueError(
             f"frames carry a {frames.state.shape[-1]}-d state but {variant.name}'s head expects "
             f"state_dim={c.state_dim}; build the variant with state_dim={frames.state.shape[-1]}, or set "
-            f"DataConfig.wrist_force={c.state_dim == state_dim(True)} as the head was trained"
+            f"DataConfig.extra_state as the head was trained (sizes: {EXTRA_STATE} beyond {STATE_DIM})"
         )
     if frames.agent_image.shape[-1] != c.image_dim:
         raise ValueError(

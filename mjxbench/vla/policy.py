@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -37,7 +37,7 @@ from mjxbench.policies.artifact import META_FILE as ARTIFACT_META
 from mjxbench.policies.artifact import read_params, read_spec
 from mjxbench.policies.artifact import save as save_artifact
 from mjxbench.vla.backbone import get_backbone
-from mjxbench.vla.data import CAMERA_KEYS, obs_state
+from mjxbench.vla.data import CAMERA_KEYS, check_extra_state, obs_state
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.vla.flow_head import FlowHeadConfig
 from mjxbench.vla.text import embed_instructions
@@ -148,11 +148,11 @@ def head_cameras(variant) -> tuple[str, ...]:
 
 def make_vla_policy(
     variant, replan_every: int, backbone: str = "efficientnet_lite0", image_sizes: Mapping[str, int] | None = None,
-    lockstep: bool = True, wrist_force: bool = False,
+    lockstep: bool = True, extra_state: Sequence[str] = (),
 ) -> Policy:
     """Policy for ``VisionEnv`` observations; params from :func:`vla_params`.
 
-    ``wrist_force``: the head's state carries the wrist force/torque (``DataConfig.wrist_force``).
+    ``extra_state``: the observations the head's state carries beyond the cup's (``DataConfig.extra_state``).
 
     ``image_sizes`` ({"agent": S, "wrist": S}) makes a wrong camera size fail at trace time
     instead of silently feeding the head features of pictures it never saw. ``lockstep``: see
@@ -186,7 +186,7 @@ def make_vla_policy(
         replan = carry["step"] % replan_every == 0
         images = {cam: obs[f"images/{cam}"] for cam in cameras}
         obs_features = cond(replan, features, stale, params["backbone"], images)
-        state = obs_state(obs, wrist_force)
+        state = obs_state(obs, extra_state)
         obs_features["state"] = state
         obs_features["instruction"] = jnp.broadcast_to(
             params["instruction"], (*state.shape[:-1], variant.config.text_dim)
@@ -325,14 +325,17 @@ def vision_env(env, stored: Mapping[str, Any]) -> VisionEnv:
                      head_cameras(variant_from_spec(stored["variant"])))
 
 
-def wrist_force(stored: Mapping[str, Any]) -> bool:
-    """Whether a stored policy's state carries the wrist force/torque (those stored before the key: no)."""
-    return bool(stored.get("wrist_force", False))
+def extra_state(stored: Mapping[str, Any]) -> tuple[str, ...]:
+    """The observations a stored policy's state carries beyond the cup's. Those stored before the key
+    recorded only whether it carried the wrist force/torque (``wrist_force``)."""
+    if "extra_state" in stored:
+        return check_extra_state(stored["extra_state"])
+    return ("force",) if stored.get("wrist_force", False) else ()
 
 
 def stored_policy(variant, stored: Mapping[str, Any]) -> Policy:
     return make_vla_policy(variant, int(stored["replan_every"]), stored["backbone"], image_sizes(stored),
-                           lockstep(stored), wrist_force(stored))
+                           lockstep(stored), extra_state(stored))
 
 
 def wrap_env(env, checkpoint) -> VisionEnv:
@@ -364,10 +367,10 @@ def load_policy(env, checkpoint) -> tuple[Policy, dict]:
 
 # -- the artifact families (pi0, pi05, openvla) ------------------------------------------------------
 def artifact_config(variant, sizes: Mapping[str, int], backbone: str, replan_every: int, lockstep: bool,
-                    wrist_force: bool = False) -> dict:
+                    extra_state: Sequence[str] = ()) -> dict:
     return {"variant": variant_spec(variant), "image_size": int(sizes["agent"]), "wrist_size": int(sizes["wrist"]),
             "backbone": backbone, "replan_every": int(replan_every), "lockstep": bool(lockstep),
-            "wrist_force": bool(wrist_force)}
+            "extra_state": list(extra_state)}
 
 
 def _build_artifact(config, env):
@@ -394,6 +397,7 @@ def export_artifact(checkpoint, out, command: str | None = None) -> pathlib.Path
     env = VisionEnv(make(meta["scene"], action_space=ACTION_SPACE), sizes["agent"], sizes["wrist"],
                     cameras=head_cameras(variant))
     config = artifact_config(variant, sizes, meta["backbone"], int(meta["replan_every"]), lockstep(meta),
-                             wrist_force(meta))
-    extra = {k: v for k, v in meta.items() if k not in ("kind", "variant", "history", "lockstep", "wrist_force")}
+                             extra_state(meta))
+    extra = {k: v for k, v in meta.items()
+             if k not in ("kind", "variant", "history", "lockstep", "wrist_force", "extra_state")}
     return save_artifact(out, family=variant.name, params=head, config=config, env=env, command=command, extra=extra)

@@ -14,9 +14,7 @@ import json
 import sys
 
 import numpy as np
-from scipy import stats
-
-from mjxbench.eval.stats import wilson_interval
+from mjxbench.eval.stats import paired_test, wilson_interval
 
 STAGES = ("pickup", "place", "align")
 
@@ -42,8 +40,8 @@ def main(a_spec: str, b_spec: str) -> None:
         x, y = np.asarray(a[stage], bool), np.asarray(b[stage], bool)
         if x.shape != y.shape:
             raise ValueError(f"{stage}: {x.size} vs {y.size} rollouts; compare evaluations on the same placements")
-        only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
-        p = stats.binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+        test = paired_test(x, y)
+        only_a, only_b, p = test["only_a"], test["only_b"], test["p"]
         rates = []
         for v in (x, y):
             lo, hi = wilson_interval(int(v.sum()), v.size)
