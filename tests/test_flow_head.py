@@ -157,6 +157,20 @@ def test_ten_euler_steps_reproduce_the_conditional_distribution(mixture_model):
     assert np.mean(np.abs(chunk_mean) < 0.3) < 0.05
 
 
+def test_zero_sample_noise_gives_one_chunk_per_observation(mixture_model):
+    """FlowHeadConfig.sample_noise = 0 integrates from the zero chunk: every key gives the same chunk,
+    where the trained distribution (sample_noise = 1) spreads over the data's noise."""
+    params, _ = mixture_model
+    cond = mixture_cond(np.zeros(64))
+    still = dataclasses.replace(MIX_CFG, sample_noise=0.0)
+    draw = lambda cfg, seed: np.asarray(sample_actions(params, cfg, cond, jax.random.key(seed)))  # noqa: E731
+    np.testing.assert_array_equal(draw(still, 3), draw(still, 4))
+    assert draw(MIX_CFG, 3).std(0).max() > 10 * draw(still, 3).std(0).max()
+    np.testing.assert_allclose(draw(still, 3).mean(0), MEAN0, atol=0.06)
+    with pytest.raises(ValueError, match="sample_noise=-0.5"):
+        FlowHeadConfig(sample_noise=-0.5)
+
+
 def test_sample_shapes_and_num_steps():
     params = jax.eval_shape(lambda k: init_flow_head(MIX_CFG, k), jax.random.key(0))
     cond = random_cond(np.random.default_rng(3), MIX_CFG, 3)

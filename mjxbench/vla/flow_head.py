@@ -92,6 +92,10 @@ class FlowHeadConfig:
     num_heads: int = 4
     mlp_dim: int = 256
     num_steps: int = 10
+    # Scale of the noise sampling starts from at t=1: 1 samples the learned distribution; 0 integrates
+    # the flow from the zero chunk, one deterministic chunk per observation (an inference setting, like
+    # num_steps: training never reads it).
+    sample_noise: float = 1.0
 
     def __post_init__(self):
         for name in (
@@ -118,6 +122,8 @@ class FlowHeadConfig:
             raise ValueError(f"FlowHeadConfig.num_phases={self.num_phases}: use 0 (no phase head) or >= 2.")
         if self.phase_loss_weight < 0:
             raise ValueError(f"FlowHeadConfig.phase_loss_weight={self.phase_loss_weight}: must be >= 0.")
+        if not self.sample_noise >= 0:
+            raise ValueError(f"FlowHeadConfig.sample_noise={self.sample_noise}: must be >= 0 (1: as trained, 0: no noise).")
         # A stored config comes back from JSON with a list; the frozen config compares as a tuple.
         object.__setattr__(self, "subtasks", tuple(self.subtasks))
         if self.subtasks and len(self.subtasks) != self.num_phases:
@@ -446,7 +452,8 @@ def sample_actions(
 
 
 def integrate(velocity, cfg: FlowHeadConfig, batch_shape: tuple[int, ...], key: jax.Array, steps: int) -> jax.Array:
-    """Euler steps ``dt = -1/steps`` of ``velocity(x, t)`` from noise at t=1 to a chunk at t=0."""
+    """Euler steps ``dt = -1/steps`` of ``velocity(x, t)`` from noise at t=1 (scaled by
+    ``cfg.sample_noise``) to a chunk at t=0."""
     dt = -1.0 / steps
 
     def euler(i, x):
@@ -454,6 +461,8 @@ def integrate(velocity, cfg: FlowHeadConfig, batch_shape: tuple[int, ...], key: 
         return x + dt * velocity(x, t)
 
     noise = jax.random.normal(key, (*batch_shape, cfg.horizon, cfg.action_dim))
+    if cfg.sample_noise != 1.0:  # at 1 the program stays the one the shipped heads' replays recorded
+        noise = cfg.sample_noise * noise
     return jax.lax.fori_loop(0, steps, euler, noise)
 
 

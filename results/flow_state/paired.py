@@ -2,6 +2,7 @@
 
     python results/flow_state/paired.py A.json B.json            # finetune_flow_head result.json files
     python results/flow_state/paired.py CMP.json:1 CMP.json:2    # rows of a pretrain_flow_head comparison
+    python results/flow_state/paired.py R.json:5 R.json:sample_noise=0   # named rows (ground_gate/replan_every.py)
     python results/flow_state/paired.py R.json@2 R2.json@2       # robustness curves at magnitude 2x
 
 Two heads on the same placements are not independent Bernoulli samples, so beside each rate's Wilson
@@ -28,8 +29,11 @@ def load(spec: str) -> tuple[str, dict]:
         m = [float(x) for x in payload["magnitudes"]].index(float(magnitude))
         return f"{path} at {magnitude}x", {stage: payload["per_rollout"][stage][m] for stage in STAGES}
     if row:
-        r = payload["rows"][int(row)]
-        return f"{path}:{row} ({r['method']}, {r['n_demos']} demos)", r["per_rollout"]
+        rows = payload["rows"]
+        # A list of comparison rows by index, or rows by name (results/ground_gate/replan_every.py's).
+        r = rows[row] if isinstance(rows, dict) else rows[int(row)]
+        label = f" ({r['method']}, {r['n_demos']} demos)" if "method" in r else ""
+        return f"{path}:{row}{label}", r["per_rollout"]
     return path, payload["per_rollout"]
 
 
