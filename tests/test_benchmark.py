@@ -18,6 +18,7 @@ from mjxbench.commands import benchmark
 from mjxbench.envs import make
 from mjxbench.eval.evaluator import EvalConfig, Evaluator
 from mjxbench.policies import stateless
+from mjxbench.vla import data as vdata
 
 STAGES = ("pickup", "place", "align")
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -294,3 +295,16 @@ def test_stage2_head_flags_reach_every_variant_that_has_an_action_expert():
         # openvla's one-step token head reads the state in its prefix only: the flag is not its.
         want = ("prefix", 0) if variant == "openvla" else ("expert", 6)
         assert (config.state_path, config.state_octaves) == want, variant
+
+
+def test_stage2_passes_the_heads_inputs_and_replanning_to_every_run(tmp_path, monkeypatch):
+    runs = {}
+    monkeypatch.setattr(benchmark, "collect", lambda args, scene, n, *a, **k: tmp_path / f"{scene}{n}")
+    monkeypatch.setattr(benchmark, "run", lambda args, name, main, run_args: runs.setdefault(name, run_args) and {})
+    monkeypatch.setattr(benchmark, "record", lambda args, table, name, result, run_args: tmp_path / name)
+    args = benchmark.Args(stage="2", scenes=("ground",), variants=("pi05",), out=tmp_path, runs=tmp_path, data=tmp_path,
+                          vla_replan_every=1, vla_data=vdata.DataConfig(extra_state=("object", "target")))
+    benchmark.stage2(args)
+    run_args = runs["ground_pi05"]
+    assert run_args.replan_every == 1 and run_args.data.extra_state == ("object", "target")
+    assert run_args.n_demos == args.n_demos_ground

@@ -83,6 +83,8 @@ class Args:
     vla_head: finetune_flow_head.Head = finetune_flow_head.Head()
     # Stage II heads' inputs (finetune_flow_head.py's --data.*; e.g. --vla-data.extra-state object target).
     vla_data: vdata.DataConfig = vdata.DataConfig()
+    # Actions of each chunk the pi0 / pi05 heads execute before replanning (<= --vla-head.horizon; openvla: 1).
+    vla_replan_every: int = finetune_flow_head.Args().replan_every
     image_collect_batch: int = 10  # Stage II demonstrations collected per batch (more on a GPU)
     # The scripted expert of every collected store (its noise acts in ee_delta only): the collection
     # CLI's. Ground's heads need --demo-expert.carry-noise 0.3: demonstrations that show corrections
@@ -191,7 +193,8 @@ def stage2(args: Args) -> list[pathlib.Path]:
             run_args = finetune_flow_head.Args(scene=scene, variant=variant, demos=demos, n_demos=n,
                                                eval_rollouts=args.eval_rollouts, out=args.runs / f"{scene}_{variant}",
                                                resume=args.resume, tensorboard=False, train=args.vla_train,
-                                               head=vla_head(args.vla_head, variant), data=args.vla_data)
+                                               head=vla_head(args.vla_head, variant), data=args.vla_data,
+                                               replan_every=args.vla_replan_every)
             if args.quick:
                 # Short rollouts too: a VLA rollout step runs the backbone on both cameras.
                 run_args = dataclasses.replace(run_args, train=dataclasses.replace(run_args.train, steps=50, warmup_steps=5),
