@@ -32,6 +32,7 @@ from mjxbench.learn.loop import run_cli
 from mjxbench.vla import data as vdata
 from mjxbench.vla.train import TrainConfig
 
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Args(ComparisonArgs):
     variant: Literal["pi0", "pi05", "openvla"] = "pi0"
