@@ -49,6 +49,7 @@ def demo_source(args: Args, env):
     info.update(source="operator", operator=dataclasses.asdict(args.operator))
     return make_operator(env, args.expert), args.operator.params(), info
 
+
 def start_from_store(args: Args, config: dict) -> None:
     earlier = Dataset(args.start_from)
     if not same_setup(args.start_from, args.scene, config):

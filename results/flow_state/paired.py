@@ -42,9 +42,7 @@ def main(a_spec: str, b_spec: str) -> None:
     print(f"A = {a_name}\nB = {b_name}")
     for stage in STAGES:
         x, y = np.asarray(a[stage], bool), np.asarray(b[stage], bool)
-        if x.shape != y.shape:
-            raise ValueError(f"{stage}: {x.size} vs {y.size} rollouts; compare evaluations on the same placements")
-        test = paired_test(x, y)
+        test = paired_test(x, y)  # refuses evaluations over different placements
         only_a, only_b, p = test["only_a"], test["only_b"], test["p"]
         rates = []
         for v in (x, y):
