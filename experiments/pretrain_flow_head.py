@@ -144,7 +144,7 @@ def stage_corpus(args: Args) -> list[dict]:
 
 
 def build_variant(args: Args):
-    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state),
+    return make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state), image_grid=args.data.image_grid,
                         **args.head.overrides(args.variant))
 
 

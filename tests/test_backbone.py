@@ -97,6 +97,20 @@ def test_features_shapes_deterministic_and_batch_independent(lite0, small_images
     assert odd.shape == (1, 2, 2, 1280)
 
 
+
+def test_grid_pool_averages_equal_blocks_row_by_row():
+    fmap = np.arange(2 * 4 * 4 * 3, dtype=np.float32).reshape(2, 4, 4, 3)
+    cells = bb.grid_pool(fmap, 2)
+    assert cells.shape == (2, 4, 3)
+    np.testing.assert_allclose(cells[:, 1], fmap[:, :2, 2:].mean(axis=(1, 2)))  # top right
+    np.testing.assert_allclose(cells[:, 2], fmap[:, 2:, :2].mean(axis=(1, 2)))  # bottom left
+    np.testing.assert_array_equal(bb.grid_pool(fmap, 4).reshape(fmap.shape), fmap)
+    np.testing.assert_allclose(bb.grid_pool(fmap, 1)[:, 0], fmap.mean(axis=(1, 2)))
+    np.testing.assert_allclose(bb.grid_pool(jax.numpy.asarray(fmap), 2), cells)  # the policy's jax path
+    with pytest.raises(ValueError, match="image_grid=3 does not divide the backbone's 4x4 feature map"):
+        bb.grid_pool(fmap, 3)
+
+
 def test_backbone_is_frozen(lite0, small_images):
     x = small_images[:1, :32, :32]
     grads = jax.grad(lambda v: bb.image_features(v, x).sum())(lite0)

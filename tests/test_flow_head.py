@@ -477,6 +477,32 @@ def test_expert_state_path_head_follows_its_state_input(octaves):
     np.testing.assert_allclose(slopes, [STATE_GAIN, STATE_GAIN], rtol=0.25)
 
 
+
+def test_image_grid_head_reads_which_cell_holds_what():
+    """image_grid=2: a camera is 4 tokens, one shared projection plus an embedding per cell, so moving
+    features between cells changes the chunk; without the cell embeddings attention over the prefix is
+    blind to the order. A pooled (one-vector) image is refused with the setting that expects it."""
+    cfg = FlowHeadConfig(**TINY, image_grid=2)
+    assert cfg.feature_shapes["agent_image"] == (4, 8) and cfg.feature_shapes["state"] == (3,)
+    params = init_flow_head(cfg, jax.random.PRNGKey(0))
+    assert params["encoder"]["cells_agent_image"].shape == (4, 32)
+    assert not any(k.startswith("cells_") for k in init_flow_head(FlowHeadConfig(**TINY), jax.random.PRNGKey(0))["encoder"])
+    rng = np.random.default_rng(0)
+    cond = {k: rng.normal(size=(2, *shape)).astype(np.float32) for k, shape in cfg.feature_shapes.items()}
+    swapped = {**cond, "agent_image": cond["agent_image"][:, ::-1]}
+    key = jax.random.PRNGKey(1)
+    chunk = sample_actions(params, cfg, cond, key)
+    assert chunk.shape == (2, 4, 2)
+    assert np.abs(chunk - sample_actions(params, cfg, swapped, key)).max() > 1e-3
+    blind = {**params, "encoder": {k: jnp.zeros_like(v) if k.startswith("cells_") else v
+                                   for k, v in params["encoder"].items()}}
+    np.testing.assert_allclose(sample_actions(blind, cfg, cond, key), sample_actions(blind, cfg, swapped, key), atol=1e-5)
+    with pytest.raises(ValueError, match=r"conditioning\['agent_image'\].*expected \(2, 4, 8\).*image_grid=2"):
+        check_cond(cfg, {**cond, "agent_image": cond["agent_image"].mean(1)})
+    with pytest.raises(ValueError, match="image_grid=0"):
+        FlowHeadConfig(image_grid=0)
+
+
 def test_state_path_config_is_checked_and_old_heads_keep_their_parameters():
     with pytest.raises(ValueError, match="state_path='wrist'"):
         FlowHeadConfig(state_path="wrist")

@@ -29,6 +29,7 @@ from mjxbench.vla.policy import (
     read_policy_meta,
     restore_policy,
     save_policy,
+    vla_params,
     wrap_env,
 )
 from mjxbench.vla.train import (
@@ -59,10 +60,12 @@ def episodes(env):
     return list(Collector(env, config=CollectConfig(batch_size=2, max_steps=100, image_size=SIZE)).episodes(2))
 
 
-def _store(path, episodes, env, images=True):
-    with EpisodeWriter(path, "desk", {"image_size": SIZE if images else None}) as writer:
+def _store(path, episodes, env, images=True, upscale=1):
+    """The episodes as a store; ``upscale``: their images that many times larger (pixels repeated)."""
+    with EpisodeWriter(path, "desk", {"image_size": SIZE * upscale if images else None}) as writer:
         for ep in episodes:
-            arrays = {k: v for k, v in ep.arrays.items() if images or not k.startswith("images/")}
+            arrays = {k: v.repeat(upscale, -3).repeat(upscale, -2) if k.startswith("images/") else v
+                      for k, v in ep.arrays.items() if images or not k.startswith("images/")}
             writer.write(Episode(arrays, ep.instruction, ep.scene, ep.seed, ep.success, ep.n_joints))
     return Dataset(path)
 
@@ -281,6 +284,38 @@ def test_extra_state_inputs_round_trip(store, frames, env, trained, tmp_path):
     acted = apply(params, obs, carry, key)[0]
     assert not np.allclose(acted, apply(params, pushed, carry, key)[0])
     assert not np.allclose(acted, apply(params, moved, carry, key)[0])
+
+
+def test_image_grid_policy_sees_the_cells_it_was_trained_on(store, episodes, env, trained, tmp_path):
+    """DataConfig.image_grid=2 on 64 px views: a camera is its backbone's 2 x 2 map, whose cells
+    average to the pooled vector. The policy computes the same cells from the views, so on a
+    demonstration's first frame it acts as the head predicts from the training features. A 32 px
+    store's 1 x 1 map has no 2 x 2 grid, and a grid head refuses pooled frames."""
+    big = _store(tmp_path / "desk64", episodes, env, upscale=2)
+    cfg = vdata.DataConfig(image_grid=2)
+    grid, pooled = vdata.load_frames(big, None, cfg), vdata.load_frames(big)
+    assert grid.agent_image.shape == grid.wrist_image.shape == (len(pooled), 4, 1280)
+    np.testing.assert_allclose(grid.agent_image.mean(1), pooled.agent_image, rtol=1e-4, atol=1e-5)
+    assert np.abs(grid.agent_image[:, 0] - grid.agent_image[:, 3]).max() > 0.1  # the cells see different parts
+    with pytest.raises(ValueError, match="image_grid=2 does not divide the backbone's 1x1 feature map"):
+        vdata.load_frames(store, None, cfg)
+    variant = make_variant("pi0", **TINY, image_grid=2, sample_noise=0.0)
+    with pytest.raises(ValueError, match="--data.image-grid 2"):
+        vdata.training_batch(pooled, variant, *vdata.fit_normalizers(pooled))
+    with pytest.raises(ValueError, match="1 x 1 grid.*pass --data.image-grid 1"):
+        finetune_flow_head.build_variant(finetune_flow_head.Args(from_=trained["policy_dir"], data=cfg))
+    norms = vdata.fit_normalizers(grid)
+    head = make_policy_params(variant, variant.init(jax.random.PRNGKey(0)), *norms)
+    first = {k: v[:1] for k, v in vdata.training_batch(grid, variant, *norms)["cond"].items()}
+    key = jax.random.PRNGKey(3)
+    predicted = norms[1].unnormalize(variant.predict_chunk(head["model"], first, key)[0, 0])
+    keys = ("images/agent", "images/wrist", "obs/ee", "obs/suction")
+    ep = big.load(0, list(keys))
+    obs = {k.removeprefix("obs/"): ep[k][0] for k in keys}
+    policy = make_vla_policy(variant, 4, image_sizes={"agent": 2 * SIZE, "wrist": 2 * SIZE})
+    params = vla_params(head, big.instructions[0])
+    action = policy.apply(params, obs, policy.init(params, obs, key), key)[0]
+    np.testing.assert_allclose(action, predicted, rtol=1e-3, atol=1e-4)
 
 
 def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):

@@ -121,7 +121,7 @@ def build_variant(args: Args):
                 f"--lora-rank {args.train.lora_rank} trains adapters on a frozen, already trained head: "
                 "pass --from CHECKPOINT (a head trained on another scene), or drop --lora-rank"
             )
-        variant = make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state),
+        variant = make_variant(args.variant, state_dim=vdata.state_dim(args.data.extra_state), image_grid=args.data.image_grid,
                                **args.head.overrides(args.variant))
         return variant, None, None, replan
     if args.head.explicit():
@@ -135,6 +135,12 @@ def build_variant(args: Args):
             f"{args.from_} was trained with extra_state={extra_state(meta)}, this run has --data.extra-state "
             f"{' '.join(args.data.extra_state) or '(none)'}: an adapted head keeps its inputs; pass "
             f"--data.extra-state {' '.join(extra_state(meta))}"
+        )
+    if variant.config.image_grid != args.data.image_grid:
+        raise ValueError(
+            f"{args.from_} reads its images on a {variant.config.image_grid} x {variant.config.image_grid} grid, this run "
+            f"has --data.image-grid {args.data.image_grid}: an adapted head keeps its inputs; pass "
+            f"--data.image-grid {variant.config.image_grid}"
         )
     if args.train.lora_rank:
         check_lora_rank(head["model"], args.train.lora_rank)

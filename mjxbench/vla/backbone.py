@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import importlib.resources
 import json
+import math
 import pickle
 from pathlib import Path
 from typing import Any
@@ -374,6 +375,19 @@ def image_features(variables, images_uint8, *, pooled: bool = True) -> jax.Array
     """
     _check_images(images_uint8)
     return _lite0_features(variables, images_uint8, pooled)
+
+
+def grid_pool(fmap, grid: int):
+    """(..., h, w, C) feature map -> (..., grid * grid, C): the mean over each of grid x grid equal
+    blocks, row by row (numpy or jax arrays). grid 1 is the global average."""
+    *lead, h, w, c = fmap.shape
+    if h % grid or w % grid:
+        raise ValueError(
+            f"image_grid={grid} does not divide the backbone's {h}x{w} feature map (1/32 of the image side): "
+            f"use a divisor of {math.gcd(h, w)}, or images whose side is a multiple of {32 * grid}"
+        )
+    blocks = fmap.reshape(*lead, grid, h // grid, grid, w // grid, c)
+    return blocks.mean(axis=(-4, -2)).reshape(*lead, grid * grid, c)
 
 
 @jax.jit

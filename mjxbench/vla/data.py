@@ -5,6 +5,8 @@ An episode store (`mjxbench.demos.dataset`) recorded with camera images becomes,
 - pooled backbone features of the agent-view and wrist images, computed once and cached beside
   the store in ``<store>/features/<backbone>_<H>x<W>/`` (one ``.npy`` per camera plus a
   manifest of the episodes it covers, so a store that grew or a smaller selection reuses it);
+  with ``DataConfig.image_grid`` > 1 the whole feature map is cached (``..._map/``) and averaged
+  over that grid's blocks, one feature vector per cell;
 - the instruction's sentence embedding (``mjxbench.vla.text``);
 - the proprio state :func:`proprio` (cup position, orientation, suction command; ``STATE_DIM``),
   followed by the observations ``DataConfig.extra_state`` names (:data:`EXTRA_STATE`);
@@ -31,7 +33,7 @@ from tqdm import tqdm
 
 from mjxbench.demos.dataset import Dataset
 from mjxbench.envs.rotations import quat_to_mat
-from mjxbench.vla.backbone import cache_features, get_backbone, load_cached_features
+from mjxbench.vla.backbone import cache_features, get_backbone, grid_pool, load_cached_features
 from mjxbench.learn.features import suction_command
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.learn.splits import episode_split
@@ -84,6 +86,9 @@ class DataConfig:
     # state_dim becomes state_dim(extra_state) and the policy reads those obs keys (recorded in its
     # checkpoint and artifact).
     extra_state: tuple[str, ...] = ()
+    # Image feature cells per camera side (FlowHeadConfig.image_grid, which the head takes from
+    # here): 1 averages the backbone's map into one vector, 2 keeps a 64 px image's 2 x 2 map.
+    image_grid: int = 1
 
     def __post_init__(self):
         if self.place_radius <= 0:
@@ -95,6 +100,8 @@ class DataConfig:
         if self.feature_batch < 1:
             raise ValueError(f"DataConfig.feature_batch={self.feature_batch} must be >= 1.")
         check_extra_state(self.extra_state)
+        if isinstance(self.image_grid, bool) or not isinstance(self.image_grid, int) or self.image_grid < 1:
+            raise ValueError(f"DataConfig.image_grid={self.image_grid!r} must be an int >= 1 (1: one pooled vector).")
 
 
 def check_extra_state(extra_state: Sequence[str]) -> tuple[str, ...]:
@@ -188,9 +195,9 @@ def _image_size(ds: Dataset, camera: str) -> tuple[int, int]:
     return int(shape[1]), int(shape[2])
 
 
-def feature_cache_dir(ds: Dataset, backbone: str) -> Path:
+def feature_cache_dir(ds: Dataset, backbone: str, pooled: bool = True) -> Path:
     h, w = _image_size(ds, "agent")
-    return ds.path / FEATURES_DIR / f"{backbone}_{h}x{w}"
+    return ds.path / FEATURES_DIR / f"{backbone}_{h}x{w}{'' if pooled else '_map'}"
 
 
 def _read_manifest(directory: Path) -> dict | None:
@@ -210,7 +217,8 @@ def _write_manifest(directory: Path, manifest: dict) -> None:
 
 
 def cached_features(ds: Dataset, positions: Sequence[int], cfg: DataConfig = DataConfig()) -> dict[str, np.ndarray]:
-    """Per-frame pooled features {"agent", "wrist"}: (sum of lengths, D) for episodes ``positions``.
+    """Per-frame features {"agent", "wrist"}: (sum of lengths, D) for episodes ``positions``, or
+    (sum of lengths, image_grid**2, D) with ``cfg.image_grid`` > 1.
 
     ``positions`` index ``ds`` (0 = its first episode). Features come from the cache beside the
     store when it covers those episodes with the same lengths; otherwise the union of what it held
@@ -221,7 +229,8 @@ def cached_features(ds: Dataset, positions: Sequence[int], cfg: DataConfig = Dat
     if not positions:
         raise ValueError("cached_features needs at least one episode position")
     store_idx, lengths = ds.indices, ds.lengths
-    directory = feature_cache_dir(ds, cfg.backbone)
+    pooled = cfg.image_grid == 1
+    directory = feature_cache_dir(ds, cfg.backbone, pooled)
     manifest = _read_manifest(directory)
     wanted = {store_idx[p]: lengths[p] for p in positions}
     cached = (
@@ -229,7 +238,7 @@ def cached_features(ds: Dataset, positions: Sequence[int], cfg: DataConfig = Dat
     )
     if any(cached.get(i) != n for i, n in wanted.items()):
         keep = {i: n for i, n in cached.items() if i in store_idx and lengths[store_idx.index(i)] == n}
-        _compute_cache(ds, directory, sorted({**keep, **wanted}), cfg)
+        _compute_cache(ds, directory, sorted({**keep, **wanted}), cfg, pooled)
         manifest = _read_manifest(directory)
     episodes, ep_lengths = manifest["episodes"], manifest["lengths"]
     offsets = np.concatenate([[0], np.cumsum(ep_lengths)])
@@ -238,13 +247,13 @@ def cached_features(ds: Dataset, positions: Sequence[int], cfg: DataConfig = Dat
     out = {}
     for camera in CAMERAS:
         feats = load_cached_features(
-            directory / f"{camera}.npy", backbone=cfg.backbone, count=int(offsets[-1]), pooled=True
+            directory / f"{camera}.npy", backbone=cfg.backbone, count=int(offsets[-1]), pooled=pooled
         )
-        out[camera] = np.asarray(feats[rows], np.float32)
+        out[camera] = np.asarray(feats[rows] if pooled else grid_pool(feats[rows], cfg.image_grid), np.float32)
     return out
 
 
-def _compute_cache(ds: Dataset, directory: Path, store_indices: list[int], cfg: DataConfig) -> None:
+def _compute_cache(ds: Dataset, directory: Path, store_indices: list[int], cfg: DataConfig, pooled: bool) -> None:
     position = {i: p for p, i in enumerate(ds.indices)}
     images = {c: [] for c in CAMERAS}
     for i in tqdm(store_indices, desc=f"load images {ds.path.name}", unit="ep", leave=False):
@@ -255,7 +264,8 @@ def _compute_cache(ds: Dataset, directory: Path, store_indices: list[int], cfg: 
     (directory / MANIFEST).unlink(missing_ok=True)
     backbone = get_backbone(cfg.backbone)
     for c in tqdm(CAMERAS, desc=f"{cfg.backbone} features", unit="camera", leave=False):
-        cache_features(np.concatenate(images[c]), backbone, directory / f"{c}.npy", batch_size=cfg.feature_batch)
+        cache_features(np.concatenate(images[c]), backbone, directory / f"{c}.npy", pooled=pooled,
+                       batch_size=cfg.feature_batch)
     lengths = [ds.lengths[position[i]] for i in store_indices]
     _write_manifest(directory, {"episodes": store_indices, "lengths": lengths, "backbone": cfg.backbone})
 
@@ -269,8 +279,8 @@ def _compute_cache(ds: Dataset, directory: Path, store_indices: list[int], cfg: 
 class Frames:
     """Per-frame arrays of a set of demonstrations, episodes back to back (raw units)."""
 
-    agent_image: np.ndarray  # (N, D)
-    wrist_image: np.ndarray  # (N, D)
+    agent_image: np.ndarray  # (N, D), or (N, cells, D) on an image grid
+    wrist_image: np.ndarray  # as agent_image
     instruction: np.ndarray  # (N, 384)
     state: np.ndarray  # (N, STATE_DIM)
     action: np.ndarray  # (N, 7)
@@ -375,10 +385,11 @@ def training_batch(
             f"state_dim={c.state_dim}; build the variant with state_dim={frames.state.shape[-1]}, or set "
             f"DataConfig.extra_state as the head was trained (sizes: {EXTRA_STATE} beyond {STATE_DIM})"
         )
-    if frames.agent_image.shape[-1] != c.image_dim:
+    if frames.agent_image.shape[1:] != c.feature_shapes["agent_image"]:
         raise ValueError(
-            f"cached image features are {frames.agent_image.shape[-1]}-d but {variant.name}'s head "
-            f"expects image_dim={c.image_dim}"
+            f"image features are {frames.agent_image.shape[1:]} per frame but {variant.name}'s head "
+            f"expects {c.feature_shapes['agent_image']} (image_dim={c.image_dim}, image_grid={c.image_grid}); "
+            f"load the frames with DataConfig.image_grid={c.image_grid} (--data.image-grid {c.image_grid})"
         )
     available = {
         "agent_image": frames.agent_image,

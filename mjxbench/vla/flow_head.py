@@ -5,8 +5,9 @@ The head sees a *conditioning* dict of per-sample arrays (any leading batch shap
 ===============  =========================  ==========================================
 key              shape                      meaning
 ===============  =========================  ==========================================
-``agent_image``  (..., image_dim)           pooled agent-view image features
-``wrist_image``  (..., image_dim)           pooled wrist-camera features (``use_wrist``)
+``agent_image``  (..., image_dim)           pooled agent-view image features, or
+                 (..., cells, image_dim)    with ``image_grid`` > 1, one row per cell
+``wrist_image``  (..., image_dim)           the same of the wrist camera (``use_wrist``)
 ``instruction``  (..., text_dim)            sentence embedding of the instruction
 ``state``        (..., state_dim)           proprioception, normalised
 ``prev_action``  (..., action_dim)          action executed at the previous step
@@ -22,7 +23,8 @@ Flow-matching conventions are openpi's pi0: ``t ~ Beta(1.5, 1) * 0.999 + 0.001``
 sampling integrates from pure noise at t=1 to t=0 with Euler steps ``dt = -1/N``.
 
 Architecture: every conditioning input becomes one token (its own projection, so no type
-embedding is needed); the H noisy action tokens are fused with a sin/cos time embedding (pi0's
+embedding is needed), an image on an ``image_grid`` one token per cell (a shared projection plus
+a learned embedding of the cell); the H noisy action tokens are fused with a sin/cos time embedding (pi0's
 action-time MLP) and a transformer runs over ``[cond tokens | action tokens]`` with a prefix mask:
 cond tokens attend only to each other, action tokens attend to everything (pi0's block mask).
 With ``state_path="expert"`` the state also enters every action token through its own MLP (after
@@ -52,6 +54,7 @@ TIME_MIN = 0.001
 TIME_MIN_PERIOD = 4e-3
 TIME_MAX_PERIOD = 4.0
 STATE_PATHS = ("prefix", "expert")
+IMAGE_KEYS = ("agent_image", "wrist_image")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +64,10 @@ class FlowHeadConfig:
     action_dim: int = 7  # [dx, dy, dz, drx, dry, drz, suction] (ee_delta action space)
     horizon: int = 50
     image_dim: int = 1280  # EfficientNet-Lite0 pooled features
+    # Tokens per camera side: the backbone's feature map averaged over image_grid x image_grid blocks,
+    # each block one token, as pi0 reads its images as patch tokens. 1: the global average, one token
+    # per camera (what heads stored before this field had). A 64 px image's map is 2 x 2.
+    image_grid: int = 1
     text_dim: int = 384  # all-MiniLM-L6-v2 sentence embedding
     state_dim: int = 9  # proprioception: panel_env obs "ee" (7) + "suction" (2)
     use_wrist: bool = True
@@ -102,6 +109,7 @@ class FlowHeadConfig:
             "action_dim",
             "horizon",
             "image_dim",
+            "image_grid",
             "text_dim",
             "state_dim",
             "width",
@@ -150,6 +158,12 @@ class FlowHeadConfig:
             )
 
     @property
+    def feature_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-sample shape of each float conditioning input, in token order."""
+        cells = (self.image_grid**2,) if self.image_grid > 1 else ()
+        return {k: (*cells, d) if k in IMAGE_KEYS else (d,) for k, d in self.feature_dims.items()}
+
+    @property
     def feature_dims(self) -> dict[str, int]:
         """Expected last-axis size of each float conditioning input, in token order."""
         dims = {"agent_image": self.image_dim}
@@ -168,12 +182,12 @@ def check_cond(cfg: FlowHeadConfig, cond: Mapping[str, jax.Array]) -> tuple[int,
             f"(use_wrist={cfg.use_wrist}) needs {list(cfg.feature_dims)}."
         )
     batch_shape = tuple(cond["state"].shape[:-1])
-    for key, dim in cfg.feature_dims.items():
+    for key, sample in cfg.feature_shapes.items():
         shape = tuple(cond[key].shape)
-        if shape != (*batch_shape, dim):
+        if shape != (*batch_shape, *sample):
             raise ValueError(
-                f"conditioning[{key!r}] has shape {shape}; expected {(*batch_shape, dim)} "
-                f"(batch shape taken from 'state', last axis from FlowHeadConfig)."
+                f"conditioning[{key!r}] has shape {shape}; expected {(*batch_shape, *sample)} "
+                f"(batch shape taken from 'state', the rest from FlowHeadConfig: image_grid={cfg.image_grid})."
             )
     if "phase" in cond and tuple(cond["phase"].shape) != batch_shape:
         raise ValueError(f"conditioning['phase'] has shape {tuple(cond['phase'].shape)}; expected {batch_shape}.")
@@ -250,14 +264,23 @@ class ObservationEncoder(nn.Module):
     @nn.compact
     def __call__(self, cond: Mapping[str, jax.Array]) -> jax.Array:
         tokens = []
-        for key in self.cfg.feature_dims:
+        for key, shape in self.cfg.feature_shapes.items():
             x = cond[key].astype(jnp.float32)
-            if key in ("agent_image", "wrist_image", "instruction"):
+            if key in (*IMAGE_KEYS, "instruction"):
                 # Backbone features are unnormalised (pooled ReLU6 maps, unit-norm sentences);
                 # LayerNorm puts them on the scale the projection expects.
                 x = nn.LayerNorm(name=f"ln_{key}")(x)
-            tokens.append(nn.Dense(self.cfg.width, name=f"proj_{key}")(x))
-        return jnp.stack(tokens, axis=-2)
+            token = nn.Dense(self.cfg.width, name=f"proj_{key}")(x)
+            if len(shape) == 2:  # grid cells: which cell a token is comes from its embedding alone
+                tokens.append(token + self.param(f"cells_{key}", nn.initializers.normal(0.02), (shape[0], self.cfg.width)))
+            else:
+                tokens.append(token[..., None, :])
+        return jnp.concatenate(tokens, axis=-2)
+
+
+def dummy_cond(cfg: FlowHeadConfig) -> dict[str, jax.Array]:
+    """A one-sample conditioning dict of zeros (what a head's ``init`` traces)."""
+    return {k: jnp.zeros((1, *shape)) for k, shape in cfg.feature_shapes.items()}
 
 
 def setup_action_side(head: nn.Module) -> None:
@@ -334,7 +357,7 @@ class FlowHead(nn.Module):
 
 def init_flow_head(cfg: FlowHeadConfig, key: jax.Array) -> Params:
     """Initial parameters (the Flax 'params' collection) of ``FlowHead(cfg)``."""
-    cond = {k: jnp.zeros((1, d)) for k, d in cfg.feature_dims.items()}
+    cond = dummy_cond(cfg)
     x = jnp.zeros((1, cfg.horizon, cfg.action_dim))
     return FlowHead(cfg).init(key, cond, x, jnp.ones((1,)))["params"]
 

@@ -36,7 +36,7 @@ from mjxbench.policies.artifact import Family, register_family
 from mjxbench.policies.artifact import META_FILE as ARTIFACT_META
 from mjxbench.policies.artifact import read_params, read_spec
 from mjxbench.policies.artifact import save as save_artifact
-from mjxbench.vla.backbone import get_backbone
+from mjxbench.vla.backbone import get_backbone, grid_pool
 from mjxbench.vla.data import CAMERA_KEYS, check_extra_state, obs_state
 from mjxbench.learn.normalize import Normalizer
 from mjxbench.vla.flow_head import FlowHeadConfig
@@ -163,7 +163,7 @@ def make_vla_policy(
     cond = lockstep_cond if lockstep else jax.lax.cond
     bb = get_backbone(backbone)
     cameras = head_cameras(variant)
-    dim = variant.config.image_dim
+    grid, shapes = variant.config.image_grid, variant.config.feature_shapes
 
     def init(params, obs, key):
         return init_carry(())
@@ -175,13 +175,14 @@ def make_vla_policy(
         def features(variables, images):
             out = {}
             for cam in cameras:  # one call per camera: the wrist view may have another size
-                flat = bb.features(variables, images[cam].reshape(-1, *images[cam].shape[-3:]))
-                out[CAMERA_KEYS[cam]] = flat.reshape(*images[cam].shape[:-3], dim)
+                flat = bb.features(variables, images[cam].reshape(-1, *images[cam].shape[-3:]), pooled=grid == 1)
+                flat = flat if grid == 1 else grid_pool(flat, grid)
+                out[CAMERA_KEYS[cam]] = flat.reshape(*images[cam].shape[:-3], *shapes[CAMERA_KEYS[cam]])
             return out
 
         def stale(variables, images):
             # Not replanning: the chunked policy reads its carried chunk, not these.
-            return {CAMERA_KEYS[cam]: jnp.zeros((*images[cam].shape[:-3], dim)) for cam in cameras}
+            return {CAMERA_KEYS[cam]: jnp.zeros((*images[cam].shape[:-3], *shapes[CAMERA_KEYS[cam]])) for cam in cameras}
 
         replan = carry["step"] % replan_every == 0
         images = {cam: obs[f"images/{cam}"] for cam in cameras}

@@ -34,6 +34,7 @@ from mjxbench.vla.flow_head import (
     Transformer,
     action_velocity,
     check_cond,
+    dummy_cond,
     euler_steps,
     flow_pair,
     integrate,
@@ -120,7 +121,7 @@ class ReasonActHead(nn.Module):
 
 
 def init_reason_act(cfg: FlowHeadConfig, key: jax.Array) -> Params:
-    cond = {k: jnp.zeros((1, d)) for k, d in cfg.feature_dims.items()}
+    cond = dummy_cond(cfg)
     tokens = jnp.asarray(subtask_vocabulary(cfg.subtasks)["inputs"][:1])
     x = jnp.zeros((1, cfg.horizon, cfg.action_dim))
     return ReasonActHead(cfg).init(key, cond, tokens, x, jnp.ones((1,)))["params"]

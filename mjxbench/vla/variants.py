@@ -38,6 +38,7 @@ from mjxbench.vla.flow_head import (
     Params,
     Transformer,
     check_cond,
+    dummy_cond,
     flow_matching_loss,
     init_flow_head,
     prefix_mask,
@@ -124,7 +125,7 @@ class TokenVariant:
         return TokenActionHead(self.config, self.num_bins)
 
     def init(self, key: jax.Array) -> Params:
-        cond = {k: jnp.zeros((1, d)) for k, d in self.config.feature_dims.items()}
+        cond = dummy_cond(self.config)
         tokens = jnp.zeros((1, self.config.action_dim), jnp.int32)
         return self.module.init(key, cond, tokens)["params"]
 
