@@ -176,6 +176,7 @@ def make_vla_policy(
             out = {}
             for cam in cameras:  # one call per camera: the wrist view may have another size
                 flat = bb.features(variables, images[cam].reshape(-1, *images[cam].shape[-3:]), pooled=grid == 1)
+                # Grid 1 keeps the backbone's own pooled program: the shipped heads' replays were recorded with it.
                 flat = flat if grid == 1 else grid_pool(flat, grid)
                 out[CAMERA_KEYS[cam]] = flat.reshape(*images[cam].shape[:-3], *shapes[CAMERA_KEYS[cam]])
             return out
