@@ -359,6 +359,9 @@ def test_mlp_with_agent_image_features(store, episodes, env, tmp_path):
 
 
 def test_clear_errors(tmp_path, episodes, env, trained):
+    # A warmup as long as the run leaves the cosine decay no step (optax refuses it deep inside).
+    with pytest.raises(ValueError, match=r"warmup_steps=50 must be in \[0, steps=50\)"):
+        TrainConfig(steps=50)
     no_images = _store(tmp_path / "noimg", episodes, env, images=False)
     with pytest.raises(ValueError, match="no camera images.*--collect.image-size"):
         vdata.load_frames(no_images)

@@ -66,8 +66,11 @@ class TrainConfig:
             )
         if not self.learning_rate > 0:
             raise ValueError(f"TrainConfig.learning_rate={self.learning_rate} must be > 0.")
-        if not 0 <= self.warmup_steps <= self.steps:
-            raise ValueError(f"TrainConfig.warmup_steps={self.warmup_steps} must be in [0, steps={self.steps}].")
+        if not 0 <= self.warmup_steps < self.steps:  # the cosine decay after the warmup needs a step
+            raise ValueError(
+                f"TrainConfig.warmup_steps={self.warmup_steps} must be in [0, steps={self.steps}): "
+                "lower the warmup or train for more steps."
+            )
         if not 0 <= self.final_lr_fraction <= 1:
             raise ValueError(f"TrainConfig.final_lr_fraction={self.final_lr_fraction} must be in [0, 1].")
         if self.lora_rank < 0:
