@@ -10,7 +10,7 @@
 # pack: the text encoder's pack (benchmarks/gpu_pack_text_encoder.py) into .gpu/vla/text_pack.npz, with
 #   the corpus instructions of CORPUS_TASKS tasks per family (default 16; a smaller corpus of the same
 #   seed starts with the same tasks).
-# hold: a call carries at most 64 MiB. The VLA checkpoints' params.npz (27 MB) move to .gpu/hold/ and
+# hold: a call carries at most 64 MiB. The VLA checkpoints' params.npz (40 MB) move to .gpu/hold/ and
 #   the pretrained head is copied whole to .gpu/init/ (carry it; INIT=$PWD/.gpu/init/pretrained_pi05).
 # restore: the params.npz back where git expects them.
 #
@@ -19,7 +19,7 @@
 set -eu
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
-VLA_HEADS=(desk_openvla desk_pi0 desk_pi05 ground_openvla ground_pi0 ground_pi05 pretrained_pi05)
+VLA_HEADS=(desk_openvla desk_pi0 desk_pi05 ground_openvla ground_pi0 ground_pi05 pretrained_pi05 pretrained_pi05_h1)
 # Imported on the device by the suite's commands and absent from its image (the image has jax, flax,
 # optax, orbax, chex, numpy, scipy, matplotlib, tokenizers, safetensors, msgpack, pyarrow, tqdm, rich).
 DEVICE_MISSING=(mujoco mujoco-core mujoco-mjx trimesh glfw pyopengl websockets brax flashbax tyro
